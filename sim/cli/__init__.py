@@ -28,7 +28,8 @@ from sim.terrain.dem import TerrainError
 __all__ = ["main", "console_main", "build_parser", "COMMANDS", "USER_ERRORS"]
 
 #: The commands (modules ``sim.cli.<name>``), in ``sim --help`` order.
-COMMANDS = ("run", "schema", "inspect", "linkbudget", "render", "view", "gallery", "trn", "campaign", "bench")
+COMMANDS = ("run", "schema", "inspect", "linkbudget", "render", "view", "gallery", "trn", "campaign", "bench",
+            "compile")
 
 #: Errors caused by the input (scene, files, campaign, dataset): exit 2 with the message.
 USER_ERRORS = (SceneError, TerrainError, TrajectoryError, DatasetError, CampaignError)
