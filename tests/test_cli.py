@@ -116,7 +116,7 @@ def _every_command_bad_input(tmp_path: Path) -> dict[str, list[str]]:
         "campaign case": ["campaign", "case", missing, "0"],
         "campaign report (empty dir)": ["campaign", "report", str(tmp_path / "empty")],
         "campaign report (not parquet)": ["campaign", "report", str(garbage.parent)],
-        "bench pulses": ["bench", "pulses", missing], "schema": ["schema", "--bogus"],
+        "bench pulses": ["bench", "pulses", missing], "schema": ["schema", "--bogus"], "compile": ["compile", "--bogus"],
         "trn": ["trn", str(tmp_path / "empty")],
     }
 
