@@ -22,7 +22,6 @@ import math
 import os
 import re
 import stat
-import tomllib
 from pathlib import Path, PurePath
 from typing import Annotated, Any, Literal, Union
 
@@ -39,6 +38,7 @@ from sim.config_errors import allowed_text, format_errors, short_repr, unknown_k
 from sim.flight.trajectory import MIN_ALTITUDE_M, csv_duration_s
 from sim.sensor.receiver import check_waveform_sizes
 from sim.terrain.distortion import structure_components, structure_rms_gradient
+from sim.tomlfile import MAX_TOML_BYTES, file_kind, read_toml_file
 
 __all__ = ["SceneError", "Scene", "Section", "load_scene", "parse_scene", "scene_json_schema"]
 
@@ -54,7 +54,7 @@ MAX_RAYS_OUT = 50_000_000
 MIN_MEMORY_LIMIT_GB = 0.002
 
 #: Largest scene, DEM, albedo or csv trajectory file read as text [B] (a scene is a few kB).
-MAX_SCENE_BYTES = 16 * 2**20
+MAX_SCENE_BYTES = MAX_TOML_BYTES
 
 
 class SceneError(ValueError):
@@ -616,7 +616,7 @@ def parse_scene(data: dict[str, Any], *, base_dir: Path | None = None, source: s
         if file and stat.S_ISDIR(st.st_mode):
             raise SceneError(f"{source}: {key}: {out} is a directory; allowed: a file path")
         if file and not stat.S_ISREG(st.st_mode):
-            raise SceneError(f"{source}: {key}: {out} is not a regular file ({_file_kind(st.st_mode)}); allowed: a "
+            raise SceneError(f"{source}: {key}: {out} is not a regular file ({file_kind(st.st_mode)}); allowed: a "
                              "regular file (a FIFO or device would be read without end)")
         if not file and not stat.S_ISDIR(st.st_mode):
             raise SceneError(f"{source}: {key}: {out} exists and is not a directory; allowed: a directory path")
@@ -634,14 +634,6 @@ def parse_scene(data: dict[str, Any], *, base_dir: Path | None = None, source: s
     out_dir = scene.output.dir if scene.output.dir is not None else Path("..") / "renders" / scene.name
     updates["output"] = scene.output.model_copy(update={"dir": res(out_dir, "output.dir", file=False)})
     return scene.model_copy(update=updates)
-
-
-def _file_kind(mode: int) -> str:
-    for test, name in ((stat.S_ISFIFO, "a FIFO"), (stat.S_ISCHR, "a character device"), (stat.S_ISBLK, "a block device"),
-                       (stat.S_ISSOCK, "a socket"), (stat.S_ISDIR, "a directory")):
-        if test(mode):
-            return name
-    return "not a regular file"
 
 
 def expand_user_path(p: Path | str, *, key: str, source: str = "<scene>") -> Path:
@@ -680,29 +672,7 @@ def load_scene(path: str | Path) -> Scene:
         The file is missing, is not valid TOML, or breaks scene.md.
     """
     path = Path(path)
-    try:
-        st = os.stat(path)
-        if stat.S_ISDIR(st.st_mode) or not stat.S_ISREG(st.st_mode):
-            raise SceneError(f"{path}: the scene path is {_file_kind(st.st_mode)}; allowed: a regular TOML file")
-        if st.st_size > MAX_SCENE_BYTES:
-            raise SceneError(f"{path}: scene file of {st.st_size} bytes; allowed: at most {MAX_SCENE_BYTES} bytes "
-                             "(a scene is a few kB of TOML)")
-        with open(path, "rb") as fh:
-            raw = fh.read(MAX_SCENE_BYTES + 1)
-        if len(raw) > MAX_SCENE_BYTES:
-            raise SceneError(f"{path}: scene file longer than {MAX_SCENE_BYTES} bytes; allowed: at most "
-                             f"{MAX_SCENE_BYTES} bytes")
-        text = raw.decode("utf-8")
-    except FileNotFoundError:
-        raise SceneError(f"{path}: scene file not found") from None
-    except (OSError, UnicodeDecodeError) as err:
-        raise SceneError(f"{path}: cannot read scene file ({err}); allowed: a readable UTF-8 TOML file") from None
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as err:
-        raise SceneError(f"{path}: not valid TOML ({err})") from None
-    except RecursionError:
-        raise SceneError(f"{path}: not valid TOML (nested too deeply)") from None
+    data = read_toml_file(path, noun="scene", error=SceneError, max_bytes=MAX_SCENE_BYTES)
     scene = parse_scene(data, base_dir=path.resolve().parent, source=str(path))
     return scene.model_copy(update={"scene_path": path.resolve()})
 

@@ -240,7 +240,7 @@ def test_bad_or_missing_name_and_base(tmp_path):
     with pytest.raises(CampaignError, match=r"rows\[0\]: no base scene"):
         load_campaign(tmp_path / "b.toml")
     (tmp_path / "c.toml").write_text('name = "c"\nbase = "nope.toml"\n')
-    with pytest.raises(CampaignError, match=r"base: .*nope\.toml: file not found"):
+    with pytest.raises(CampaignError, match=r"base: .*nope\.toml: base scene file not found"):
         load_campaign(tmp_path / "c.toml")
 
 
@@ -271,3 +271,30 @@ def test_every_shipped_campaign_expands(path):
     if camp.settings["kind"] == "sensitivity" and str(camp.settings["vary"]).startswith("meta."):
         key = camp.settings["vary"][len("meta."):]
         assert all(key in c["meta"] for c in cases)
+
+
+def test_campaign_and_base_files_get_the_scene_files_guards(tmp_path):
+    """Campaign files and their base scenes are read like scene files (sim.tomlfile): a FIFO or
+    device is refused before it is opened, as are oversized, non-UTF-8 and too deeply nested files."""
+    import os
+
+    from sim.tomlfile import MAX_TOML_BYTES
+
+    fifo = tmp_path / "fifo.toml"
+    os.mkfifo(fifo)
+    with pytest.raises(CampaignError, match=r"fifo\.toml: the campaign path is a FIFO; allowed: a regular TOML file"):
+        load_campaign(fifo)
+    (tmp_path / "c.toml").write_text('name = "c"\nbase = "fifo.toml"\n')
+    with pytest.raises(CampaignError, match=r"base: .*fifo\.toml: the base scene path is a FIFO"):
+        load_campaign(tmp_path / "c.toml")
+    with pytest.raises(CampaignError, match=r"the campaign path is a directory"):
+        load_campaign(tmp_path)
+    (tmp_path / "latin1.toml").write_bytes('name = "caf\xe9"\n'.encode("latin-1"))
+    with pytest.raises(CampaignError, match=r"latin1\.toml: cannot read campaign file .*allowed: a readable UTF-8"):
+        load_campaign(tmp_path / "latin1.toml")
+    (tmp_path / "deep.toml").write_text("x = " + "[" * 50000 + "]" * 50000 + "\n")
+    with pytest.raises(CampaignError, match=r"deep\.toml: not valid TOML"):
+        load_campaign(tmp_path / "deep.toml")
+    (tmp_path / "big.toml").write_text('name = "big"\nbase = "tiny.toml"\n' + "#" * MAX_TOML_BYTES + "\n")
+    with pytest.raises(CampaignError, match=rf"big\.toml: campaign file of \d+ bytes; allowed: at most {MAX_TOML_BYTES} bytes"):
+        load_campaign(tmp_path / "big.toml")

@@ -109,7 +109,6 @@ import dataclasses
 import difflib
 import json
 import re
-import tomllib
 from pathlib import Path
 from typing import Annotated, Any, ClassVar, Literal
 
@@ -119,6 +118,7 @@ from sim.campaign import CampaignError
 from sim.campaign.ids import stable_hash
 from sim.config_errors import format_errors, short_repr
 from sim.scene import Scene, SceneError, Section, parse_scene
+from sim.tomlfile import read_toml_file
 from sim.trn import TrnConfig
 
 __all__ = ["CampaignError", "Campaign", "CampaignFile", "CampaignRow", "load_campaign", "parse_campaign",
@@ -381,15 +381,8 @@ class Campaign:
     spec: CampaignFile | None = None
 
 
-def _read_toml(path: Path, what: str) -> dict:
-    try:
-        return tomllib.loads(path.read_text())
-    except FileNotFoundError:
-        raise CampaignError(f"{what}: {path}: file not found") from None
-    except IsADirectoryError:
-        raise CampaignError(f"{what}: {path}: is a directory; allowed: a TOML file") from None
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as err:
-        raise CampaignError(f"{what}: {path}: not valid TOML ({err})") from None
+def _read_toml(path: Path, what: str, noun: str) -> dict:
+    return read_toml_file(path, noun=noun, error=CampaignError, prefix=f"{what}: ")
 
 
 def parse_campaign(data: dict, *, base_dir: Path | None = None, path: Path | None = None) -> Campaign:
@@ -425,7 +418,7 @@ def parse_campaign(data: dict, *, base_dir: Path | None = None, path: Path | Non
     def load_base(rel: str, where: str) -> str:
         p = (base_dir / rel).resolve()
         if str(p) not in bases:
-            bases[str(p)] = _read_toml(p, f"{src}: {where}")
+            bases[str(p)] = _read_toml(p, f"{src}: {where}", "base scene")
         return str(p)
 
     default_base = load_base(spec.base, "base") if spec.base is not None else None
@@ -439,7 +432,7 @@ def parse_campaign(data: dict, *, base_dir: Path | None = None, path: Path | Non
 def load_campaign(path) -> Campaign:
     """Read and validate a campaign TOML file (:func:`parse_campaign`)."""
     path = Path(path).resolve()
-    return parse_campaign(_read_toml(path, "campaign"), base_dir=path.parent, path=path)
+    return parse_campaign(_read_toml(path, "campaign", "campaign"), base_dir=path.parent, path=path)
 
 
 def _source(campaign: Campaign) -> str:
