@@ -16,12 +16,13 @@ A kernel already in the cache is loaded, not compiled again, so running it twice
 from __future__ import annotations
 
 import copy
+import sys
 import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
 
-__all__ = ["PRECOMPILE_SCENES", "CompileReport", "compile_kernels"]
+__all__ = ["PRECOMPILE_SCENES", "CompileReport", "compile_kernels", "compiled_in_this_process"]
 
 _BASE = {
     "schema_version": 1, "seed": 1, "duration_s": 0.05,
@@ -101,3 +102,26 @@ def compile_kernels(*, progress=None) -> CompileReport:
             names.append(name)
     return CompileReport(scenes=tuple(names), wall_s=time.perf_counter() - t0,
                          cache_dir=CACHE_DIR or "__pycache__ beside each module of sim")
+
+
+def compiled_in_this_process() -> list[str]:
+    """Names of the simulator's numba kernels this process compiled instead of loading from the cache.
+
+    Read from each already imported kernel's dispatcher statistics (``stats.cache_misses``);
+    empty when every kernel came from the cache (or none ran).
+
+    Returns
+    -------
+    list of str
+        ``module.function`` names, sorted.
+    """
+    from numba.core.dispatcher import Dispatcher
+
+    names = set()
+    for mod_name, mod in list(sys.modules.items()):
+        if not mod_name.startswith("sim.") or mod is None:
+            continue
+        for attr, obj in list(vars(mod).items()):
+            if isinstance(obj, Dispatcher) and sum(obj.stats.cache_misses.values()) > 0:
+                names.add(f"{mod_name}.{attr}")
+    return sorted(names)

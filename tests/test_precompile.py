@@ -67,6 +67,7 @@ def test_compile_then_runs_compile_nothing(tmp_path):
     cold = _run(["run", "scenes/quickstart.toml", "-q", "--duration-s", "0.1", "-o", str(tmp_path / "cold")],
                 tmp_path / "other_cache", debug=True)
     assert len(_saved(cold.stdout + cold.stderr)) >= 5
+    assert "note: this run compiled" in cold.stderr and "sim compile" in cold.stderr
 
     r = _run(["compile"], cache)
     assert "compiled kernels" in r.stdout and str(cache) in r.stdout
@@ -80,6 +81,7 @@ def test_compile_then_runs_compile_nothing(tmp_path):
         text = out.stdout + out.stderr
         assert "data loaded" in text
         assert _saved(text) == [], f"{args}: compiled after sim compile: {_saved(text)}"
+        assert "note: this run compiled" not in out.stderr
         assert (tmp_path / args[-1]).exists()
 
     # a second sim compile loads everything and compiles nothing

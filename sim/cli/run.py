@@ -3,9 +3,11 @@
 from __future__ import annotations
 
 import errno
+import sys
 from pathlib import Path
 
 from sim.output.dataset import DatasetError
+from sim.precompile import compiled_in_this_process
 from sim.run import run_scene, summary_line
 from sim.scene import MIN_MEMORY_LIMIT_GB, SceneError, expand_user_path, load_scene, parse_scene
 from sim.terrain.tiles import parse_memory_size
@@ -74,6 +76,11 @@ def cmd_run(args) -> int:
     if exrs:
         print("renders: " + ", ".join(str(p) for p in exrs))
     print(summary_line(path))
+    compiled = compiled_in_this_process() if "numba" in sys.modules else []
+    if compiled:
+        print(f"note: this run compiled {len(compiled)} numba kernels (a machine's first run, or changed kernel "
+              "sources); later runs load them from the cache, and `sim compile` does it ahead of time",
+              file=sys.stderr)
     return 0
 
 
