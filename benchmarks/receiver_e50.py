@@ -26,7 +26,7 @@ import os
 
 import numpy as np
 
-from sim.sensor import detection
+from sim.sensor import coincidence as detection  # photon_counting_false_alarm_rate_hz (moved from detection.py)
 from sim.sensor import linkbudget as lb
 from sim.sensor.detection import DetectorParams
 from sim.sensor.receiver import FWHM_PER_SIGMA, receiver_chain

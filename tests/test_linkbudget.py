@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 from scipy import integrate, stats
 
-from sim.sensor import detection
+from sim.sensor import coincidence, detection
 from sim.sensor import linkbudget as lb
 
 LAM_M = 1064e-9
@@ -168,26 +168,27 @@ def test_photon_counting_against_scipy_poisson():
     ns = np.array([0.0, 0.3, 2.0, 7.5, 40.0])[:, None, None]
     nb = np.array([0.0, 0.05, 1.0])[None, :, None]
     k = np.array([1, 2, 3, 5, 10])[None, None, :]
-    p = detection.photon_counting_window_probability(signal_pe=ns, background_pe=nb, threshold_counts=k)
+    p = coincidence.photon_counting_window_probability(signal_pe=ns, background_pe=nb, threshold_counts=k)
     ref = 1.0 - stats.poisson.cdf(k - 1, ns + nb)
     np.testing.assert_allclose(p, ref, rtol=1e-10, atol=1e-15)
     with pytest.raises(ValueError, match="threshold_counts"):
-        detection.photon_counting_window_probability(signal_pe=1.0, background_pe=0.0, threshold_counts=1.5)
+        coincidence.photon_counting_window_probability(signal_pe=1.0, background_pe=0.0, threshold_counts=1.5)
     # per-second background coincidence rate: k = 1 every event; small psi: r P(k - 1 events in the window)
     r = np.array([1e4, 1e6])
-    np.testing.assert_allclose(detection.photon_counting_false_alarm_rate_hz(
+    np.testing.assert_allclose(coincidence.photon_counting_false_alarm_rate_hz(
         background_rate_hz=r, threshold_counts=1, coincidence_window_s=5e-9), r)
-    nu = detection.photon_counting_false_alarm_rate_hz(background_rate_hz=r, threshold_counts=3, coincidence_window_s=5e-9)
+    nu = coincidence.photon_counting_false_alarm_rate_hz(background_rate_hz=r, threshold_counts=3,
+                                                         coincidence_window_s=5e-9)
     np.testing.assert_allclose(nu, r * stats.poisson.pmf(2, r * 5e-9), rtol=3e-2)
-    pfa = detection.photon_counting_false_alarm_probability(background_rate_hz=r, threshold_counts=3,
-                                                            coincidence_window_s=5e-9, duration_s=1e-4)
+    pfa = coincidence.photon_counting_false_alarm_probability(background_rate_hz=r, threshold_counts=3,
+                                                              coincidence_window_s=5e-9, duration_s=1e-4)
     np.testing.assert_allclose(pfa, -np.expm1(-nu * 1e-4), rtol=1e-12)
     b = np.array([1e6, 1e8])
-    kk = detection.photon_counting_threshold_for_false_alarm_rate(false_alarm_rate_hz=1e3, background_rate_hz=b,
-                                                                  coincidence_window_s=5e-9)
+    kk = coincidence.photon_counting_threshold_for_false_alarm_rate(false_alarm_rate_hz=1e3, background_rate_hz=b,
+                                                                    coincidence_window_s=5e-9)
     for bi, ki in zip(b, kk):
-        rate = [detection.photon_counting_false_alarm_rate_hz(background_rate_hz=bi, threshold_counts=j,
-                                                              coincidence_window_s=5e-9) for j in (ki, ki - 1)]
+        rate = [coincidence.photon_counting_false_alarm_rate_hz(background_rate_hz=bi, threshold_counts=j,
+                                                                coincidence_window_s=5e-9) for j in (ki, ki - 1)]
         assert rate[0] <= 1e3 < rate[1]
 
 
@@ -218,8 +219,8 @@ def test_max_range_solver_crosses_target(model, reflectance):
         pd = _apd_pd
     else:
         def pd(n):
-            return detection.photon_counting_window_probability(signal_pe=0.1 * n, background_pe=0.07,
-                                                                threshold_counts=3)
+            return coincidence.photon_counting_window_probability(signal_pe=0.1 * n, background_pe=0.07,
+                                                                  threshold_counts=3)
     r = lb.max_range_m(reflectance=reflectance, detection_probability=pd, p_detect_target=0.9,
                        **LINK)
 

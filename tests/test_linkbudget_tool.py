@@ -1,4 +1,4 @@
-"""Tests of sim.sensor.sizing: closed forms, the simulator's own waveform, flags and the CLI."""
+"""Tests of sim.sensor.sizing (+ sizing_tables): closed forms, the simulator's own waveform, flags and the CLI."""
 
 import tomllib
 from pathlib import Path
@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from sim.sensor import beam, linkbudget as lb, sizing as tool, waveform
+from sim.sensor import beam, linkbudget as lb, sizing as tool, sizing_tables as tables, waveform
 from sim.cli import main
 from sim.scene import parse_scene
 from sim.setup import detector_params
@@ -115,17 +115,17 @@ def test_detection_model_matches_the_simulators_waveform(detector, threshold, in
 
 
 def test_slope_spreading_and_darkening_shorten_the_range():
-    tab = tool.max_range_table(scene_with(), albedos=(0.1, 0.3), incidences_deg=(0, 30, 60))
+    tab = tables.max_range_table(scene_with(), albedos=(0.1, 0.3), incidences_deg=(0, 30, 60))
     r = tab.max_range_m
     assert r.shape == (2, 3) and np.all(np.diff(r, axis=1) < 0) and np.all(r[1] > r[0])
     # Lambert darkens by cos(i) on top of the spreading that lunar-Lambert (g = 0) shows alone
-    lam = tool.max_range_table(lambert_scene(), albedos=(0.3,), incidences_deg=(30, 60)).max_range_m[0]
-    ll = tool.max_range_table(scene_with(fov_mrad=10.0), albedos=(0.3,), incidences_deg=(30, 60)).max_range_m[0]
+    lam = tables.max_range_table(lambert_scene(), albedos=(0.3,), incidences_deg=(30, 60)).max_range_m[0]
+    ll = tables.max_range_table(scene_with(fov_mrad=10.0), albedos=(0.3,), incidences_deg=(30, 60)).max_range_m[0]
     assert np.all(lam < ll)
 
 
 def test_footprint_crossover_is_pixel_over_divergence():
-    fp = tool.footprint_table(scene_with(divergence_mrad=0.4), incidences_deg=(0.0, 60.0))
+    fp = tables.footprint_table(scene_with(divergence_mrad=0.4), incidences_deg=(0.0, 60.0))
     px = np.array([5.0, 10.0, 20.0, 30.0, 60.0])
     np.testing.assert_allclose(fp.pixel_size_m, px)
     np.testing.assert_allclose(fp.crossover_range_m[0], px / 0.4e-3, rtol=1e-12)
@@ -137,13 +137,13 @@ def test_footprint_crossover_is_pixel_over_divergence():
     assert fp.operating_range_m[k] == pytest.approx(3750 / np.cos(np.radians(30)))
     assert fp.operating_footprint_normal_m[k] == pytest.approx(3750 / np.cos(np.radians(30)) * 0.4e-3)
     # 2 mrad: 17.3 km x 2 mrad / cos 30 = 40 m > 20 m pixel
-    wide = tool.footprint_table(divergence_rad=2e-3)
+    wide = tables.footprint_table(divergence_rad=2e-3)
     assert not wide.operating_met[wide.operating_pixel_m == 20.0].any()
     assert wide.operating_met[wide.operating_pixel_m == 60.0].all()
 
 
 def flags(scene, **kw):
-    return {r.parameter: r.met for r in tool.requirements_check(scene, **kw)}
+    return {r.parameter: r.met for r in tables.requirements_check(scene, **kw)}
 
 
 def test_requirement_flags_flip():
@@ -160,7 +160,7 @@ def test_requirement_flags_flip():
     assert flags(lola, design_incidence_deg=0.0)["Points per second"] is True  # 28 Hz x 5 spots = 140 /s
     # the range gate limits the maximum range, and a dark steep target is out of reach
     assert flags(scene_with(max_range_m=25000.0), design_incidence_deg=0.0)["Maximum range"] is False
-    rows = tool.requirements_check(scene_with(), design_albedo=0.005, design_incidence_deg=60.0)
+    rows = tables.requirements_check(scene_with(), design_albedo=0.005, design_incidence_deg=60.0)
     assert rows[0].met is False and rows[0].value < 30000.0
 
 

@@ -1,6 +1,6 @@
 """Photon-counting receiver (sim.sensor.photon_counting): per-event simulation, non-paralysable dead
 time and the k-coincidence detector against closed forms, and the analytic statistics of
-sim.sensor.detection against the event simulation (binomial / count confidence bounds).
+sim.sensor.coincidence against the event simulation (binomial / count confidence bounds).
 
 (a) k = 1: P_d = 1 - exp(-N) at every sample period, the window irrelevant, FA rate = the
     registered rate; (b) k = 2, 3: P_d on a flat plate does not depend on the digitiser's sample
@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from sim.sensor import detection as dn
+from sim.sensor import coincidence as cn
 from sim.sensor import photon_counting as pcm
 from sim.sensor.detection import DetectorParams
 from sim.sensor.receiver import FWHM_PER_SIGMA
@@ -76,13 +76,13 @@ def test_k1_false_alarm_is_the_first_background_event():
     """k = 1: the first false alarm of a live channel is the first raw event, rate r whatever the dead time."""
     r = np.array([1e5, 1e7, 1e9])
     for td in (0.0, 10e-9):
-        nu = dn.photon_counting_false_alarm_rate_hz(background_rate_hz=r, threshold_counts=1, coincidence_window_s=6e-9,
+        nu = cn.photon_counting_false_alarm_rate_hz(background_rate_hz=r, threshold_counts=1, coincidence_window_s=6e-9,
                                                     dead_time_s=td)
         np.testing.assert_allclose(nu, r, rtol=1e-12)
     _, out = flat(1e7, duration_s=1e-7, n=20_000, k=1, window_s=6e-9, dead_s=50e-9)
     assert binomial_ok(np.isfinite(out[:, 0]).sum(), 20_000, -np.expm1(-1e7 * 1e-7))
     # threshold from a false-alarm rate: k = 1 when the whole rate is below it
-    assert dn.photon_counting_threshold_for_false_alarm_rate(false_alarm_rate_hz=1e6, background_rate_hz=9e5,
+    assert cn.photon_counting_threshold_for_false_alarm_rate(false_alarm_rate_hz=1e6, background_rate_hz=9e5,
                                                              coincidence_window_s=6e-9) == 1
 
 
@@ -126,7 +126,7 @@ def test_k2_scan_probability_exact_closed_form():
     assert 0.3 < 1 - p_none < 0.7
     assert binomial_ok(np.isfinite(out[:, 0]).sum(), n, 1 - p_none)
     # Naus' rate (the simulator's false-alarm law) agrees with the exact value to 1 %
-    nu = dn.photon_counting_false_alarm_rate_hz(background_rate_hz=r, threshold_counts=2, coincidence_window_s=w)
+    nu = cn.photon_counting_false_alarm_rate_hz(background_rate_hz=r, threshold_counts=2, coincidence_window_s=w)
     assert -np.expm1(-nu * t) == pytest.approx(1 - p_none, rel=0.01)
 
 
@@ -135,13 +135,13 @@ def test_background_coincidences_follow_naus(k, r):
     """Stationary background, k = 3, 4: fraction of gates with a coincidence vs Naus' Q2 (Q3/Q2)^(L-2)."""
     t, w, n = 1e-6, 6e-9, 20_000
     _, out = flat(r, duration_s=t, n=n, k=k, window_s=w, seed=k)
-    nu = dn.photon_counting_false_alarm_rate_hz(background_rate_hz=r, threshold_counts=k, coincidence_window_s=w)
-    h = dn.coincidence_hazard(threshold_counts=k, window_mean_counts=r * w)
+    nu = cn.photon_counting_false_alarm_rate_hz(background_rate_hz=r, threshold_counts=k, coincidence_window_s=w)
+    h = cn.coincidence_hazard(threshold_counts=k, window_mean_counts=r * w)
     assert nu == pytest.approx(r * h)
     psi = r * w  # Naus (1982): P(no coincidence in L = T / w windows) ~ Q2 (Q3 / Q2)^(L - 2)
-    g, pk = dn._poisson_sf(k, psi), dn._poisson_pmf(k, psi)
-    q2 = (1 - g) ** 2 - (k - 1) * pk * dn._poisson_pmf(k - 2, psi) - (k - 1 - psi) * pk * dn._poisson_cdf(k - 3, psi)
-    lr = dn._naus_log_ratio(k, np.array(psi))
+    g, pk = cn._poisson_sf(k, psi), cn._poisson_pmf(k, psi)
+    q2 = (1 - g) ** 2 - (k - 1) * pk * cn._poisson_pmf(k - 2, psi) - (k - 1 - psi) * pk * cn._poisson_cdf(k - 3, psi)
+    lr = cn._naus_log_ratio(k, np.array(psi))
     p = 1 - q2 * np.exp(float(lr) * (t / w - 2))
     assert 0.2 < p < 0.8
     assert binomial_ok(np.isfinite(out[:, 0]).sum(), n, p)
@@ -206,10 +206,10 @@ def test_dead_time_is_non_paralysable(r):
 @pytest.mark.parametrize("r,td", [(1.5e7, 2e-9), (3e7, 4e-9)])
 def test_dead_time_false_alarms_k2_exact_renewal(r, td):
     """k = 2 with tau_d: a coincidence iff a live waiting time E <= tau - tau_d; the defective renewal
-    equation's decay rate (detection._k2_dead_time_rate) against the simulated gates."""
+    equation's decay rate (coincidence._k2_dead_time_rate) against the simulated gates."""
     t, w, n = 1e-6, 6e-9, 20_000
     _, out = flat(r, duration_s=t, n=n, k=2, window_s=w, dead_s=td)
-    nu = dn.photon_counting_false_alarm_rate_hz(background_rate_hz=r, threshold_counts=2, coincidence_window_s=w,
+    nu = cn.photon_counting_false_alarm_rate_hz(background_rate_hz=r, threshold_counts=2, coincidence_window_s=w,
                                                 dead_time_s=td)
     # (r - nu) exp((r - nu) w') = r exp(nu td)
     assert (r - nu) * np.exp((r - nu) * (w - td)) == pytest.approx(r * np.exp(nu * td), rel=1e-9)
@@ -224,13 +224,13 @@ def test_dead_time_false_alarms_k3_live_window_mapping():
     1 / (1 + r tau_d), within 0.02 + binomial of the simulated gates; and never when w' <= 0."""
     r, t, w, td, n = 5e7, 1e-6, 8e-9, 1e-9, 20_000
     _, out = flat(r, duration_s=t, n=n, k=3, window_s=w, dead_s=td)
-    nu = dn.photon_counting_false_alarm_rate_hz(background_rate_hz=r, threshold_counts=3, coincidence_window_s=w,
+    nu = cn.photon_counting_false_alarm_rate_hz(background_rate_hz=r, threshold_counts=3, coincidence_window_s=w,
                                                 dead_time_s=td)
     p = -np.expm1(-nu * t)
     assert 0.3 < p < 0.9
     lo, hi = stats.binom.interval(CONF, n, p)
     assert lo - 0.02 * n <= np.isfinite(out[:, 0]).sum() <= hi + 0.02 * n
-    assert dn.photon_counting_false_alarm_rate_hz(background_rate_hz=1e9, threshold_counts=3, coincidence_window_s=5e-9,
+    assert cn.photon_counting_false_alarm_rate_hz(background_rate_hz=1e9, threshold_counts=3, coincidence_window_s=5e-9,
                                                   dead_time_s=3e-9) == 0.0
     _, out = flat(1e9, duration_s=2e-7, n=200, k=3, window_s=5e-9, dead_s=3e-9)
     assert not np.isfinite(out[:, 0]).any()

@@ -5,10 +5,9 @@ import numpy as np
 import pytest
 from scipy import optimize, stats
 
+from sim.sensor.coincidence import photon_counting_detection_probability, photon_counting_false_alarm_rate_hz
 from sim.sensor.detection import (
     DetectorParams,
-    photon_counting_detection_probability,
-    photon_counting_false_alarm_rate_hz,
     sampled_upcrossing_rate_hz,
     threshold_for_false_alarm_rate,
 )
@@ -289,7 +288,7 @@ def test_photon_counting_dead_time_saturates_the_expected_record():
 
 
 def test_photon_counting_p_detect_is_the_coincidence_model():
-    """p_detect = P(k-coincidence) of the shot's expected profile (detection.photon_counting_detection_probability
+    """p_detect = P(k-coincidence) of the shot's expected profile (coincidence.photon_counting_detection_probability
     on a fine closed-form grid, independent of the sample period) x P(no false alarm before the window)."""
     det = DetectorParams(detector="photon_counting", threshold_pe=3, dark_count_rate_hz=0.0)
     sig_t = 6e-9 / FWHM_PER_SIGMA

@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from sim.scene import load_scene
-from sim.sensor.sizing import (
+from sim.sensor.sizing_tables import (
     DESIGN_ALBEDO,
     DESIGN_INCIDENCE_DEG,
     footprint_table,

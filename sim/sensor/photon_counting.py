@@ -29,7 +29,7 @@ uniform order statistics; with dead time the registered events are drawn directl
 rescaling (Exp(1) steps of the cumulative intensity from each end of dead time). Every
 uniform is :func:`sim.seeding.counter_uniform` of (seed, stream, shot, beam, index), so no
 chunking or thread count changes a value. Background coincidences in the gate before and after
-the window are drawn from Naus' rate (:func:`sim.sensor.detection.photon_counting_false_alarm_rate_hz`).
+the window are drawn from Naus' rate (:func:`sim.sensor.coincidence.photon_counting_false_alarm_rate_hz`).
 The channel is live at the window start (background registrations in the last tau_d before it,
 probability ~ r tau_d, are neglected), and a coincidence window longer than the shot's window
 sees the background of the window only.
@@ -71,12 +71,12 @@ from scipy.special import gammaln, ndtr, ndtri, pdtr, xlogy
 
 from sim import seeding
 from sim.sensor import _wavekernels as kern
-from sim.sensor.detection import (
-    DetectorParams,
+from sim.sensor.coincidence import (
     photon_counting_detection_probability,
     photon_counting_threshold_for_false_alarm_rate,
     window_counts,
 )
+from sim.sensor.detection import DetectorParams
 from sim.sensor.linkbudget import SPEED_OF_LIGHT_MPS
 
 __all__ = ["ECHO_FRACTION", "PhotonDetections", "thresholds", "window_threshold", "half_grid_rates", "poisson_ppf",

@@ -52,10 +52,10 @@ from sim.sensor import _wavekernels as kern
 from sim.sensor import discriminators as disc
 from sim.sensor import receiver as rx
 from sim.sensor import photon_counting as pcm
+from sim.sensor.coincidence import photon_counting_false_alarm_rate_hz
 from sim.sensor.detection import (
     DetectorParams,
     apd_detection_probability,
-    photon_counting_false_alarm_rate_hz,
     threshold_for_false_alarm_rate,
 )
 from sim.sensor.echo import (  # noqa: F401 (re-exported)
