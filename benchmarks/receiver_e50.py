@@ -26,7 +26,7 @@ import os
 
 import numpy as np
 
-from sim.sensor import coincidence as detection  # photon_counting_false_alarm_rate_hz (moved from detection.py)
+from sim.sensor import coincidence
 from sim.sensor import linkbudget as lb
 from sim.sensor.detection import DetectorParams
 from sim.sensor.receiver import FWHM_PER_SIGMA, receiver_chain
@@ -110,7 +110,7 @@ def photon_counting_table(n_shots: int) -> str:
                 if min(frac[-1], ana[-1]) > 0.9:
                     break
             k = float(res.threshold_pe[0])
-            far = float(detection.photon_counting_false_alarm_rate_hz(
+            far = float(coincidence.photon_counting_false_alarm_rate_hz(
                 background_rate_hz=bg + det.dark_count_rate_hz, threshold_counts=k, coincidence_window_s=6e-9))
             e, e_a = _e50_interp(grid, frac), _e50_interp(grid, ana)
             lines.append(f"| {label} | {bg + det.dark_count_rate_hz:.3g} | {sp:g} | {k:g} | {far:.3g} | {e:.3f} | "

@@ -1,8 +1,9 @@
 """Link budget of a pulsed laser altimeter on an extended diffuse target.
 
 Pure, vectorised functions: received energy per sub-ray, photoelectrons, solar background,
-maximum range. The detection statistics (analog APD and photon counting, false-alarm rates)
-and :class:`DetectorParams` are in :mod:`sim.sensor.detection`.
+maximum range. The detection statistics are in :mod:`sim.sensor.detection` (analog APD,
+false-alarm rates, :class:`DetectorParams`) and :mod:`sim.sensor.coincidence` (photon
+counting: k-coincidence, dead time, Naus' scan statistic).
 
 Verified (physics.md sections 3 and 4; the tests pin each number):
 
