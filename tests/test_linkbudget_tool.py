@@ -234,3 +234,25 @@ def test_background_sees_the_receive_path_only():
     d["lidar"]["amplifier_noise_pe"] = 3.0
     with pytest.raises(SceneError, match="amplifier_noise_a_per_rthz"):
         parse_scene(d)
+
+
+def test_photon_counting_pd_of_a_very_wide_echo_on_the_bounded_grid(monkeypatch):
+    """An echo 2000x wider than the coincidence window (the root search's far bracket end): the
+    tool's grid is bounded (sigma / 4096 instead of tau / 8: 4x fewer nodes here, and millions
+    fewer at the 1e9 m bracket end, where a k = 3 table used to take > 20 min and 6 GB) and
+    its P_d equals the one on the unbounded tau / 8 grid to 1e-4."""
+    sc = lambert_scene(detector="photon_counting", threshold_pe=3.0, dead_time_ns=1.0, coincidence_window_ns=4.0)
+    model = tool.receiver_model(sc, background_pe_per_s=2e3)
+    tau = model.coincidence_window_s
+    sig_t = 2000.0 * tau
+    assert sig_t / tool._MAX_STEPS_PER_SIGMA > 3.9 * tau / 8.0
+    echo_rms = sig_t * C / 2.0
+    seen = []
+    for signal_pe in (300.0, 600.0, 1000.0):
+        pd, _, _ = tool._photon_counting_pd(model, signal_pe=signal_pe, echo_rms_m=echo_rms)
+        with monkeypatch.context() as m:
+            m.setattr(tool, "_MAX_STEPS_PER_SIGMA", np.inf)
+            fine, _, _ = tool._photon_counting_pd(model, signal_pe=signal_pe, echo_rms_m=echo_rms)
+        assert pd == pytest.approx(fine, abs=1e-4)
+        seen.append(fine)
+    assert min(seen) < 0.5 < max(seen) < 1.0  # the comparison spans the transition

@@ -320,6 +320,10 @@ def detection_probability(model: ReceiverModel, *, signal_pe: float, echo_rms_m:
     return pd * float(np.exp(-model.false_alarm_rate_hz * 2.0 * gate / _C))
 
 
+#: Finest grid of :func:`_photon_counting_pd` in steps per echo rms (bounds its cost for very wide echoes).
+_MAX_STEPS_PER_SIGMA = 4096.0
+
+
 def photon_counting_window_half_sigmas() -> float:
     """The simulator's minimum window half-width about the echo [rms]."""
     return float(WINDOW_HALF_SIGMAS)
@@ -330,7 +334,10 @@ def _photon_counting_pd(model: ReceiverModel, *, signal_pe: float, echo_rms_m: f
 
     Profile lambda(t) = N phi(t; sigma_p) + r_b over the window the simulator uses (+/- h sigma_p,
     h = max(5, sqrt(2 ln(A / eps)))), :func:`sim.sensor.coincidence.photon_counting_detection_probability`
-    on a grid of sigma_p / 16 (and <= tau / 8). Noise-free: 1 if the expected registered signal in
+    on a grid of sigma_p / 16 (and <= tau / 8, but at least sigma_p / ``_MAX_STEPS_PER_SIGMA``: an
+    echo wider than 512 tau, such as the root search's far bracket end, has its window content
+    interpolated within a grid step, a relative error of psi below sigma_p / (8 x 4096^2 tau),
+    instead of millions of nodes). Noise-free: 1 if the expected registered signal in
     the best window (k = 1: in all) reaches k. Returns (P_d, peak [counts per bin], region level).
     """
     ch = model.chain
@@ -342,7 +349,7 @@ def _photon_counting_pd(model: ReceiverModel, *, signal_pe: float, echo_rms_m: f
     h = max(photon_counting_window_half_sigmas(), np.sqrt(2.0 * np.log(s_pk / eps)) if s_pk > eps else 0.0)
     sig_t = 2.0 * echo_rms_m / _C
     tau = model.coincidence_window_s
-    dt = min(sig_t / 16.0, tau / 8.0)
+    dt = min(sig_t / 16.0, max(tau / 8.0, sig_t / _MAX_STEPS_PER_SIGMA))
     t = np.arange(-h * sig_t, h * sig_t + 0.5 * dt, dt)
     lam_s = signal_pe * np.exp(-0.5 * (t / sig_t) ** 2) / (np.sqrt(2.0 * np.pi) * sig_t)
     lam = lam_s + model.baseline_rate_pe_per_s
