@@ -32,7 +32,7 @@ _BASE = {
     "trajectory": {"kind": "linear", "start_lat_deg": -85.0, "start_lon_deg": 45.0, "start_altitude_m": 3000.0,
                    "heading_deg": 180.0, "ground_speed_mps": 100.0, "vertical_speed_mps": 0.0, "pitch_deg": 0.0},
     "lidar": {"prf_hz": 100.0, "rays_per_beam": 7, "detector": "apd", "min_range_m": 100.0, "max_range_m": 30000.0},
-    "output": {"per_ray": False, "waveforms": False, "rerun": False, "exr": False},
+    "output": {"dir": "out", "per_ray": False, "waveforms": False, "rerun": False, "exr": False},
 }
 
 #: ``(name, overrides of the base scene)``: together they reach every compiled kernel.

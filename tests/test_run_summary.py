@@ -85,3 +85,23 @@ def test_frame_exr_header_has_no_numpy_reprs(tmp_path):
         texts = {k: v for k, v in f.header().items() if isinstance(v, str)}
     assert texts and not [k for k, v in texts.items() if "np." in v or "array(" in v]
     assert re.search(r"t = \d+(\.\d+)? s", texts["sim.pose_source"])
+
+
+def test_a_sunlit_run_at_the_default_threshold_warns_about_its_false_alarms(tmp_path):
+    """Sun at 20 deg, the default 20 pe threshold, 15 km up: the solar background crosses it before many
+    echoes, and the summary says so and what to set; the dark run and the run with the threshold
+    placed by a false-alarm rate (lidar.false_alarm_rate_hz) do not warn."""
+    lit = scene(tmp_path / "lit", sun={"elevation_deg": 20.0, "azimuth_deg": 90.0}, lidar={"rays_per_beam": 7},
+                trajectory={"start_altitude_m": 15000.0})
+    out = run_scene(lit)
+    line = summary_line(out)
+    s = json.loads((out / "manifest.json").read_text())["summary"]
+    assert s["false_alarms_first"] > 0.1 * s["shots"]
+    assert "warning: " in line and "false alarm as their first return" in line and "lidar.false_alarm_rate_hz" in line
+    for sc in (scene(tmp_path / "dark", lidar={"rays_per_beam": 7}),
+               scene(tmp_path / "far", sun={"elevation_deg": 20.0, "azimuth_deg": 90.0},
+                     lidar={"rays_per_beam": 7, "false_alarm_rate_hz": 10.0}, trajectory={"start_altitude_m": 15000.0})):
+        out = run_scene(sc)
+        s = json.loads((out / "manifest.json").read_text())["summary"]
+        assert s["false_alarms_first"] <= 0.1 * s["shots"]
+        assert "false alarm as their first return" not in summary_line(out)

@@ -11,7 +11,7 @@ import numpy as np
 
 from sim.geometry import latlon_from_body
 
-__all__ = ["height_above_terrain_m", "no_hit_reason", "MAX_RECAST_SHOTS"]
+__all__ = ["height_above_terrain_m", "no_hit_reason", "MAX_RECAST_SHOTS", "FALSE_ALARM_WARN_FRACTION"]
 
 #: At most this many shots (evenly spaced) are re-cast without a range limit to diagnose a run
 #: with no hit.
@@ -123,6 +123,10 @@ def summary_extras(res) -> dict:
             "first_hit_elev_m": first_elev, "no_hit_reason": no_hit_reason(res)}
 
 
+#: Fraction of shots with a first-return false alarm above which the run summary warns.
+FALSE_ALARM_WARN_FRACTION = 0.1
+
+
 def summary_suffix(summary: dict) -> str:
     """The run-summary text of :func:`summary_extras`'s keys (empty for manifests without them)."""
     above = summary.get("start_height_above_terrain_m")
@@ -139,6 +143,12 @@ def summary_suffix(summary: dict) -> str:
             out += f"; {sphere - first:.0f} m above the terrain the first beam hits ({first:+.0f} m)"
     if summary.get("no_hit_reason"):
         out += f"\nwarning: no beam hit the terrain: {summary['no_hit_reason']}"
+    shots, fa = summary.get("shots") or 0, summary.get("false_alarms_first") or 0
+    if shots and fa > FALSE_ALARM_WARN_FRACTION * shots:
+        out += (f"\nwarning: {fa} of {shots} shots ({100.0 * fa / shots:.0f} %) report a false alarm as their first "
+                "return (background or dark noise crossed the threshold before the echo); set "
+                "lidar.false_alarm_rate_hz to place the threshold by the noise (a lower rate sets it higher), or raise "
+                "lidar.threshold_pe")
     return out
 
 
