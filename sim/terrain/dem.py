@@ -478,7 +478,7 @@ class WindowedRaster:
             return True
         rows, cols = self.shape
         px, py = np.meshgrid([0.0, cols / 2.0, cols], [0.0, rows / 2.0, rows])
-        x, y = self.transform * (px.ravel(), py.ravel())
+        x, y = self.transform @ (px.ravel(), py.ravel())
         try:
             lon, lat = branch_transformer(self.crs_wkt).transform(x, y, direction="INVERSE")
             # the other CRS's map x on the branch of this raster (periodic projections, lon_0 = 180 ...)

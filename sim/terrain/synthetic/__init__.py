@@ -317,7 +317,7 @@ def generate_heights(*, size_px: tuple[int, int], pixel_size_m: float, seed: int
     if b.fbm_floored:
         rest = np.degrees(np.arctan(np.hypot(np.tan(np.radians(b.craters_deg)), np.tan(np.radians(b.regional_deg)))))
         warnings.warn(f"craters ({b.craters_deg:.1f} deg) and regional relief ({b.regional_deg:.1f} deg) together give "
-                      f"{rest:.1f} deg rms slope at the {p} m baseline, more than rms_slope_deg = {rms_slope_deg}; "
+                      f"{rest:.1f} deg rms slope at the {p:.4g} m baseline, more than rms_slope_deg = {rms_slope_deg:.4g}; "
                       f"the fBm keeps {b.fbm_deg:.1f} deg and the surface ~{b.total_deg:.1f} deg "
                       f"(lower crater_saturation or regional_relief_m to reach the target)",
                       RuntimeWarning, stacklevel=2)
