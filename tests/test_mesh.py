@@ -158,3 +158,41 @@ def test_refined_hits_do_not_depend_on_the_float32_frame(backend, holes):
     det = d11 * d22 - d12 ** 2
     s, t = (d22 * w1 - d12 * w2) / det, (d11 * w2 - d12 * w1) / det
     assert min(s.min(), t.min(), (1 - s - t).min()) > -1e-9
+
+
+@pytest.mark.parametrize("holes", [False, True])
+def test_blocked_threaded_mesh_equals_the_one_pass_grid(holes):
+    """A grid of many position blocks (computed on the mesh thread pool) has, bit for bit, the
+    vertices of one pass over every pixel (dem.body_from_pixel), relative to the float32 and
+    the float64 origins, and the faces of the quad rule (a, c', b), (b, c', d) in order."""
+    from sim.terrain import mesh as mesh_mod
+
+    rows, cols = 700, 800  # 560 k vertices: 5 blocks
+    assert rows * cols > 4 * mesh_mod._POSITION_BLOCK
+    dem = _flat_dem(rows=rows, cols=cols, p=20.0)
+    rng = np.random.default_rng(4)
+    elev = (rng.standard_normal((rows, cols)) * 30.0).astype(np.float32)
+    if holes:
+        elev[100:130, 200:260] = np.nan
+    dem = Dem(elevation_m=elev, transform=dem.transform, crs_wkt=dem.crs_wkt, radius_m=R)
+    origin = np.array([1000.0, -2000.0, 1.7e6])
+    ref = origin + [0.5, 0.25, -3.0]
+    m = mesh_dem(dem, origin_body_m=origin, refine_origin_body_m=ref)
+    r, c = np.meshgrid(np.arange(rows), np.arange(cols), indexing="ij")
+    h = np.where(np.isfinite(elev), elev, 0.0).astype(np.float64).ravel()
+    pos = dem.body_from_map(*dem.map_from_pixel(r.ravel(), c.ravel()), h)
+    a = (np.arange(rows - 1)[:, None] * cols + np.arange(cols - 1)[None, :]).ravel()
+    faces = np.stack([a, a + cols, a + 1, a + 1, a + cols, a + cols + 1], axis=1).reshape(-1, 3)
+    pixel = np.repeat(a, 2)
+    if holes:
+        ok = np.isfinite(elev).ravel()
+        keep = ok[faces].all(axis=1)
+        used = np.zeros(ok.size, bool)
+        used[faces[keep].ravel()] = True
+        faces, pixel, pos = (np.cumsum(used) - 1)[faces[keep]], pixel[keep], pos[used]
+        assert np.array_equal(m.face_slot, np.flatnonzero(keep))
+    assert not m.flipped
+    assert np.array_equal(m.vertices_m, pos - ref)
+    assert np.array_equal(m.vertices_local, (pos - origin).astype(np.float32))
+    assert np.array_equal(m.faces, faces) and m.faces.dtype == np.int32
+    assert np.array_equal(m.face_pixel, pixel) and m.face_pixel.dtype == np.int64

@@ -18,12 +18,13 @@ whole mesh's ranges, points and normals bit for bit.
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
 
 import numpy as np
 
 from sim.geometry import body_from_latlon
-from sim.raycast import GridRefinement
+from sim.raycast import GridRefinement, thread_pool
 from sim.terrain.dem import Dem, TerrainError
 
 __all__ = ["TerrainMesh", "mesh_dem", "default_origin_body_m"]
@@ -97,16 +98,19 @@ class TerrainMesh:
 
 
 def _grid_faces(rows: int, cols: int, dtype=np.int64) -> tuple[np.ndarray, np.ndarray]:
-    """All faces of a rows x cols vertex grid and the upper-left pixel of each."""
-    a = (np.arange(rows - 1, dtype=dtype)[:, None] * cols + np.arange(cols - 1, dtype=dtype)[None, :]).ravel()
-    b = a + 1
-    cc = a + cols
-    d = cc + 1
-    # (a, c, b) and (b, c, d) are counter-clockwise in (east, north) for a north-up grid.
-    faces = np.empty((a.size * 2, 3), dtype=dtype)
-    faces[0::2, 0], faces[0::2, 1], faces[0::2, 2] = a, cc, b
-    faces[1::2, 0], faces[1::2, 1], faces[1::2, 2] = b, cc, d
-    return faces, np.repeat(a, 2)
+    """All faces of a rows x cols vertex grid and the upper-left pixel of each (int64).
+
+    Quad ``(r, c)`` (upper-left vertex ``a = r cols + c``, then ``b = a + 1``, ``c' = a + cols``,
+    ``d = c' + 1``) gives faces ``2 q`` = (a, c', b) and ``2 q + 1`` = (b, c', d), which are
+    counter-clockwise in (east, north) for a north-up grid. Each array is one broadcast sum
+    written in order (no strided passes over the hundreds of MB a 4096^2 grid takes).
+    """
+    row = (np.arange(rows - 1, dtype=dtype) * cols)[:, None, None]
+    col = np.arange(cols - 1, dtype=dtype)[None, :, None]
+    corner = np.array([0, cols, 1, 1, cols, cols + 1], dtype=dtype)[None, None, :]
+    faces = (row + (col + corner)).reshape(-1, 3)
+    face_pixel = (row.astype(np.int64) + (col.astype(np.int64) + np.zeros((1, 1, 2), np.int64))).reshape(-1)
+    return faces, face_pixel
 
 
 def default_origin_body_m(dem: Dem, shape: tuple[int, int] | None = None) -> np.ndarray:
@@ -123,22 +127,38 @@ def default_origin_body_m(dem: Dem, shape: tuple[int, int] | None = None) -> np.
 _POSITION_BLOCK = 1 << 17
 
 
-def _grid_positions(geo: Dem, h: np.ndarray, *, rows: int, cols: int, r_off: int, c_off: int) -> np.ndarray:
-    """Body-frame positions (rows * cols, 3) [m] of grid vertices with heights ``h`` (rows * cols,).
+def _grid_positions(geo: Dem, h: np.ndarray, *, rows: int, cols: int, r_off: int, c_off: int,
+                    origin_body_m: np.ndarray, refine_origin_body_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Grid vertices with heights ``h`` (rows * cols,): float32 relative to ``origin_body_m`` and
+    float64 relative to ``refine_origin_body_m`` [m], each (rows * cols, 3).
 
-    Computed in blocks of whole rows (elementwise, so the same values as one pass over the
-    whole grid, without its gigabytes of temporaries: 4096^2 vertices took 9.5 s in one pass).
+    Body positions are computed in blocks of whole rows and both outputs written per block
+    (elementwise, so the same values as one pass over the whole grid, without its gigabytes
+    of temporaries and with no full-size float64 position array), on the ``sim-mesh`` thread
+    pool when there are enough blocks (the same values whatever the thread count).
     """
-    pos = np.empty((rows * cols, 3))
+    local = np.empty((rows * cols, 3), dtype=np.float32)
+    refined = np.empty((rows * cols, 3))
     step = max(1, _POSITION_BLOCK // max(cols, 1))
     col = np.arange(cols) + c_off
-    for r0 in range(0, rows, step):
+
+    def block(r0: int) -> None:
         r1 = min(rows, r0 + step)
         rr = np.repeat(np.arange(r0, r1) + r_off, cols)
         cc = np.tile(col, r1 - r0)
         x, y = geo.map_from_pixel(rr, cc)
-        pos[r0 * cols:r1 * cols] = geo.body_from_map(x, y, h[r0 * cols:r1 * cols])
-    return pos
+        pos = geo.body_from_map(x, y, h[r0 * cols:r1 * cols])
+        local[r0 * cols:r1 * cols] = pos - origin_body_m
+        np.subtract(pos, refine_origin_body_m, out=refined[r0 * cols:r1 * cols])
+
+    starts = range(0, rows, step)
+    n_threads = min(os.cpu_count() or 1, len(starts) // 2)
+    if n_threads > 1:  # pyproj (>= 3.1) and numpy release the GIL; blocks write disjoint rows
+        list(thread_pool(n_threads, name="sim-mesh").map(block, starts))
+    else:
+        for r0 in starts:
+            block(r0)
+    return local, refined
 
 
 def mesh_dem(dem: Dem, *, origin_body_m: np.ndarray | None = None, refine_origin_body_m: np.ndarray | None = None,
@@ -177,11 +197,12 @@ def mesh_dem(dem: Dem, *, origin_body_m: np.ndarray | None = None, refine_origin
     r_off, c_off = (int(v) for v in offset_px)
     h = dem.elevation_m.astype(np.float64).ravel()
     valid = np.isfinite(h)
-    pos = _grid_positions(geo, np.where(valid, h, 0.0), rows=rows, cols=cols, r_off=r_off, c_off=c_off)
     if origin_body_m is None:
         origin_body_m = default_origin_body_m(dem)
     origin = np.asarray(origin_body_m, dtype=np.float64).reshape(3)
     ref = origin if refine_origin_body_m is None else np.asarray(refine_origin_body_m, dtype=np.float64).reshape(3)
+    verts, verts_m = _grid_positions(geo, np.where(valid, h, 0.0), rows=rows, cols=cols, r_off=r_off, c_off=c_off,
+                                     origin_body_m=origin, refine_origin_body_m=ref)
     cols_v = cols
     wraps = bool(dem.wraps_in_longitude)
     if wraps:
@@ -189,12 +210,11 @@ def mesh_dem(dem: Dem, *, origin_body_m: np.ndarray | None = None, refine_origin
         # so a row of quads closes the seam between the last and the first column
         cols_v = cols + 1
         ring = (np.arange(rows)[:, None] * cols + np.r_[np.arange(cols), 0][None, :]).ravel()
-        pos, valid = pos[ring], valid[ring]
+        verts, verts_m, valid = verts[ring], verts_m[ring], valid[ring]
     face_slot = None
     if valid.all() and rows * cols_v < 2**31:
         # no holes: every grid vertex is used and keeps its index, every slot is a face
         faces, face_pixel = _grid_faces(rows, cols_v, dtype=np.int32)
-        used_pos = pos
     else:
         faces, face_pixel = _grid_faces(rows, cols_v)
         keep = valid[faces].all(axis=1)
@@ -205,10 +225,8 @@ def mesh_dem(dem: Dem, *, origin_body_m: np.ndarray | None = None, refine_origin
         used = np.zeros(valid.size, dtype=bool)
         used[faces.ravel()] = True
         remap = np.cumsum(used) - 1
-        used_pos = pos[used]
+        verts, verts_m = verts[used], verts_m[used]
         faces = remap[faces].astype(np.int32)
-    verts = (used_pos - origin).astype(np.float32)
-    verts_m = used_pos - ref
     if cols_v != cols:  # seam quads belong to the last column's pixels
         face_pixel = (face_pixel // cols_v) * cols + face_pixel % cols_v
     # Orientation check: normals must point away from the body centre (majority vote over at
@@ -218,9 +236,11 @@ def mesh_dem(dem: Dem, *, origin_body_m: np.ndarray | None = None, refine_origin
     n = np.cross(verts[fs[:, 1]] - v0, verts[fs[:, 2]] - v0)
     centre = v0 + origin
     flipped = bool(np.sum(np.einsum("ij,ij->i", n, centre) > 0) < fs.shape[0] / 2)
-    if flipped:
-        faces = faces[:, [0, 2, 1]]
+    if flipped:  # (a, b, c) -> (a, c, b), in place (a column, not a copy of the whole array)
+        second = faces[:, 1].copy()
+        faces[:, 1] = faces[:, 2]
+        faces[:, 2] = second
     return TerrainMesh(vertices_local=np.ascontiguousarray(verts), faces=np.ascontiguousarray(faces),
-                       origin_body_m=origin, face_pixel=face_pixel.astype(np.int64), grid_shape=(rows, cols),
+                       origin_body_m=origin, face_pixel=face_pixel, grid_shape=(rows, cols),
                        vertices_m=verts_m, refine_origin_body_m=ref, wraps=wraps, flipped=flipped,
                        face_slot=face_slot)
