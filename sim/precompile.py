@@ -53,14 +53,15 @@ class CompileReport:
         Names of the built-in scenes run (:data:`PRECOMPILE_SCENES`).
     wall_s : float
         Wall time of the whole call [s].
-    cache_dir : str
-        Where numba keeps the machine code (``NUMBA_CACHE_DIR``, or each module's
-        ``__pycache__`` folder when unset).
+    cache_dirs : tuple of str
+        The folders numba keeps the machine code in (each kernel module's ``__pycache__``
+        folder, or under ``NUMBA_CACHE_DIR`` or numba's user-wide cache when that is not
+        writable), as the kernels' dispatchers report them.
     """
 
     scenes: tuple[str, ...]
     wall_s: float
-    cache_dir: str
+    cache_dirs: tuple[str, ...]
 
 
 def _merged(base: dict, extra: dict) -> dict:
@@ -85,8 +86,6 @@ def compile_kernels(*, progress=None) -> CompileReport:
     -------
     CompileReport
     """
-    from numba.core.config import CACHE_DIR
-
     from sim.run import run_scene
     from sim.scene import parse_scene
 
@@ -100,8 +99,19 @@ def compile_kernels(*, progress=None) -> CompileReport:
             scene = parse_scene(data, base_dir=Path(tmp), source=f"<built-in scene {name}>")
             run_scene(scene, dest=Path(tmp) / name)
             names.append(name)
-    return CompileReport(scenes=tuple(names), wall_s=time.perf_counter() - t0,
-                         cache_dir=CACHE_DIR or "__pycache__ beside each module of sim")
+    dirs = sorted({d.stats.cache_path for d in _sim_dispatchers() if d.stats.cache_path})
+    return CompileReport(scenes=tuple(names), wall_s=time.perf_counter() - t0, cache_dirs=tuple(dirs))
+
+
+def _sim_dispatchers() -> list:
+    """The numba dispatchers defined in the simulator's imported modules."""
+    from numba.core.dispatcher import Dispatcher
+
+    out = []
+    for mod_name, mod in list(sys.modules.items()):
+        if mod_name.startswith("sim.") and mod is not None:
+            out += [obj for obj in list(vars(mod).values()) if isinstance(obj, Dispatcher)]
+    return out
 
 
 def compiled_in_this_process() -> list[str]:
@@ -115,13 +125,4 @@ def compiled_in_this_process() -> list[str]:
     list of str
         ``module.function`` names, sorted.
     """
-    from numba.core.dispatcher import Dispatcher
-
-    names = set()
-    for mod_name, mod in list(sys.modules.items()):
-        if not mod_name.startswith("sim.") or mod is None:
-            continue
-        for attr, obj in list(vars(mod).items()):
-            if isinstance(obj, Dispatcher) and sum(obj.stats.cache_misses.values()) > 0:
-                names.add(f"{mod_name}.{attr}")
-    return sorted(names)
+    return sorted({f"{d.__module__}.{d.__name__}" for d in _sim_dispatchers() if sum(d.stats.cache_misses.values())})

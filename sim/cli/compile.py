@@ -14,7 +14,7 @@ def cmd_compile(args) -> int:
 
     report = compile_kernels(progress=show)
     print(f"compiled kernels ({', '.join(report.scenes)}) in {report.wall_s:.1f} s; machine code cached in "
-          f"{report.cache_dir}")
+          + ", ".join(report.cache_dirs))
     return 0
 
 
