@@ -415,6 +415,10 @@ class Raycast(Section):
     backend: Literal["embree", "open3d"] = "embree"
     threads: Annotated[int, Field(ge=0, le=256, description="0 = every core")] = 0
     chunk_pulses: Annotated[int, Field(ge=1, le=1_000_000)] = 2000
+    bvh_quality: Literal["auto", "low", "medium", "high"] = Field(default="auto", description=(
+        "Embree BVH build quality, a speed setting (the same hits bit for bit, but for a ray through a mesh vertex, "
+        "which may get another triangle of that vertex). low builds ~3x faster and traces ~1.3x slower; auto = low "
+        "when the run casts fewer than 10 rays per triangle, else medium"))
 
 
 class Tiling(Section):

@@ -152,3 +152,61 @@ def test_concurrent_callers_share_the_pool():
     for h in out:
         for name in FIELDS:
             assert np.array_equal(getattr(h, name), getattr(ref, name), equal_nan=True), name
+
+
+def _dem_mesh(n=256, seed=5):
+    """A rough DEM (south polar stereographic, 20 m) meshed as the simulator meshes terrain."""
+    from affine import Affine
+
+    from sim.terrain.dem import Dem, polar_stereographic_crs
+    from sim.terrain.mesh import mesh_dem
+
+    crs = polar_stereographic_crs(center_lat_deg=-85.0, center_lon_deg=45.0, radius_m=R_MOON)
+    y0 = 2 * R_MOON * np.tan(np.radians(2.5)) + n * 10.0
+    h = gaussian_filter(np.random.default_rng(seed).standard_normal((n, n)), 2.0)
+    elev = ((h - h.min()) / np.ptp(h) * 800.0).astype(np.float32)
+    elev[40:60, 100:130] = np.nan  # a no-data hole
+    dem = Dem(elevation_m=elev, transform=Affine(20.0, 0, -n * 10.0, 0, -20.0, y0), crs_wkt=crs.to_wkt(),
+              radius_m=R_MOON)
+    return dem, mesh_dem(dem)
+
+
+def test_bvh_build_quality_changes_no_hit_on_a_dem_mesh():
+    """raycast.bvh_quality / build_quality is a speed setting: low, medium and high BVHs of a DEM
+    mesh give the same hits bit for bit (the float64 walk picks the triangle the float64 ray
+    crosses whichever triangle Embree reports), rays aimed at shared edges included. The one
+    exception: a ray aimed exactly at a vertex may get another triangle of that vertex, with the
+    same hit point and a range within 1e-11 m (rounding decides which facet claims it)."""
+    dem, mesh = _dem_mesh()
+    rows, cols = dem.shape
+    rng = np.random.default_rng(8)
+    n = 40_000
+    # random points, points on grid edges (half-integer column) and grid vertices (integer pixel)
+    r = np.concatenate([rng.uniform(5, rows - 6, n // 2), rng.integers(5, rows - 6, n // 2).astype(float)])
+    on_vertex = np.r_[np.zeros(n // 2, bool), rng.random(n // 2) < 0.5]
+    c = np.concatenate([rng.uniform(5, cols - 6, n // 2), rng.integers(5, cols - 6, n // 2) + np.where(on_vertex[n // 2:], 0.0, 0.5)])
+    target = dem.body_from_pixel(r, c, dem.elevation_at_map(*dem.map_from_pixel(r, c)))
+    up = target / np.linalg.norm(target, axis=1, keepdims=True)
+    o = target + 5000.0 * (up + rng.normal(0, 0.05, (n, 3)))
+    ok = np.all(np.isfinite(o), axis=1)
+    o, d, on_vertex = o[ok], (target - o)[ok], on_vertex[ok]
+    hits = {}
+    for q in ("low", "medium", "high"):
+        caster = make_caster(mesh.vertices_local, mesh.faces, mesh.origin_body_m, backend="embree", n_threads=2,
+                             backface_miss=True, refine=mesh.refinement(), build_quality=q)
+        assert caster.packets and caster.build_quality == q
+        hits[q] = caster.cast(o, d, max_range_m=20000.0)
+    ref = hits["medium"]
+    assert ref.hit.mean() > 0.9
+    for q in ("low", "high"):
+        h = hits[q]
+        for f in FIELDS:  # every ray not aimed at a vertex: bit for bit
+            assert np.array_equal(getattr(h, f)[~on_vertex], getattr(ref, f)[~on_vertex],
+                                  equal_nan=f not in ("hit", "prim_id")), (q, f)
+        assert np.array_equal(h.hit, ref.hit) and np.array_equal(h.point_body_m, ref.point_body_m, equal_nan=True)
+        assert np.nanmax(np.abs(h.range_m - ref.range_m)) < 1e-11
+        other = np.flatnonzero(h.prim_id != ref.prim_id)
+        assert other.size < 0.01 * on_vertex.sum()
+        assert all(set(mesh.faces[h.prim_id[i]]) & set(mesh.faces[ref.prim_id[i]]) for i in other)
+    with pytest.raises(ValueError, match="build_quality must be one of"):
+        make_caster(mesh.vertices_local, mesh.faces, mesh.origin_body_m, backend="embree", build_quality="best")

@@ -275,3 +275,29 @@ def test_point_nav_carries_the_navigation_error(tmp_path):
     ang = np.arccos(np.clip(np.einsum("ij,ij->i", d, dn), -1, 1))
     assert np.all(ang > 0) and np.all(ang < np.radians(0.3))
     assert np.allclose(np.linalg.norm(pn - hp, axis=1), 2 * s["range_true_m"] * np.sin(ang / 2), rtol=1e-6)
+
+
+def test_bvh_quality_is_a_speed_setting_of_the_run(tmp_path):
+    """raycast.bvh_quality: "auto" picks low for a run of few rays per triangle and medium for
+    many; low, medium and high give the same shots and rays, column for column, bit for bit."""
+    from sim.terrain.source import AUTO_LOW_BVH_RAYS_PER_TRIANGLE, bvh_quality_for, terrain_source
+
+    base = tiny(tmp_path, output={"per_ray": True})
+    assert base.raycast.bvh_quality == "auto"
+    rays = base.n_pulses * base.lidar.rays_per_beam
+    assert rays < AUTO_LOW_BVH_RAYS_PER_TRIANGLE * 2 * 256 * 256 and bvh_quality_for(base) == "low"
+    dense = tiny(tmp_path, dem={"synthetic": {"size_px": [32, 32]}}, duration_s=20.0, lidar={"rays_per_beam": 37})
+    assert dense.n_pulses * 37 >= AUTO_LOW_BVH_RAYS_PER_TRIANGLE * 2 * 32 * 32
+    assert terrain_source(dense).bvh_quality == "medium"
+    runs = {}
+    for q in ("low", "medium", "high"):
+        sc = tiny(tmp_path, output={"per_ray": True}, raycast={"bvh_quality": q})
+        assert terrain_source(sc).bvh_quality == q
+        runs[q] = simulate(sc)
+    for q in ("low", "high"):
+        for table in ("shots", "rays"):
+            a, b = getattr(runs[q], table), getattr(runs["medium"], table)
+            assert set(a) == set(b)
+            for col in a:
+                assert np.array_equal(np.asarray(a[col]), np.asarray(b[col]),
+                                      equal_nan=np.asarray(a[col]).dtype.kind == "f"), (q, table, col)

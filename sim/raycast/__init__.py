@@ -142,7 +142,7 @@ def make_caster(vertices_local, faces, origin_body_m, *, backend: str = "embree"
         Ray-tracing backend.
     **options
         ``n_threads``, ``chunk_rays``, ``backface_miss``, ``refine`` (a
-        :class:`GridRefinement`: DEM meshes) for both backends, ``robust`` (embree).
+        :class:`GridRefinement`: DEM meshes) for both backends, ``robust`` and ``build_quality`` (embree).
 
     Returns
     -------

@@ -34,6 +34,8 @@ _NATIVE_RAY_PROPERTY = {16: 34, 8: 33, 4: 32}
 #: Rays prepared / refined per call of the per-ray loops inside the packet loop (a multiple
 #: of 16): amortises the calls, stays in the L1/L2 cache.
 _BLOCK_RAYS = 256
+#: ``RTCBuildQuality`` values of the ``build_quality`` option.
+BUILD_QUALITIES = {"low": 0, "medium": 1, "high": 2}
 #: ``RTC_RAY_QUERY_FLAG_COHERENT`` (Embree 4), ``RTC_FEATURE_FLAG_ALL``
 _QUERY_COHERENT, _FEATURE_ALL = 1 << 16, 0xFFFFFFFF
 
@@ -60,7 +62,9 @@ def _embree_c():
                "rtcCommitGeometry": (None, [vp]), "rtcAttachGeometry": (ctypes.c_uint, [vp, vp]),
                "rtcReleaseGeometry": (None, [vp]), "rtcCommitScene": (None, [vp]), "rtcGetSceneDevice": (vp, [vp]),
                "rtcReleaseDevice": (None, [vp]), "rtcGetDeviceError": (ctypes.c_int, [vp]),
-               "rtcGetDeviceProperty": (ctypes.c_ssize_t, [vp, ctypes.c_int])}
+               "rtcGetDeviceProperty": (ctypes.c_ssize_t, [vp, ctypes.c_int]),
+               "rtcSetSceneBuildQuality": (None, [vp, ctypes.c_int]),
+               "rtcSetGeometryBuildQuality": (None, [vp, ctypes.c_int])}
         for name, (res, args) in sig.items():
             f = getattr(lib, name)
             f.restype, f.argtypes = res, args
@@ -102,7 +106,7 @@ def _scene_handles(scene, device) -> tuple[int, int] | None:
     return scene_ptr, dev_ptr
 
 
-def _fast_attach(scene, device, vertices_local: np.ndarray, faces: np.ndarray) -> bool:
+def _fast_attach(scene, device, vertices_local: np.ndarray, faces: np.ndarray, *, build_quality: int = 1) -> bool:
     """Attach a triangle mesh to an embreex scene with two vectorised buffer copies.
 
     embreex's ``TriangleMesh`` copies through Python-level indexing (~0.5 us per vertex,
@@ -135,6 +139,7 @@ def _fast_attach(scene, device, vertices_local: np.ndarray, faces: np.ndarray) -
     vbuf[:, :3] = vertices_local
     vbuf[:, 3] = 0.0
     np.ctypeslib.as_array((ctypes.c_int32 * (3 * nf)).from_address(pi)).reshape(nf, 3)[:] = faces
+    lib.rtcSetGeometryBuildQuality(geom, build_quality)
     lib.rtcCommitGeometry(geom)
     lib.rtcAttachGeometry(scene_ptr, geom)
     lib.rtcReleaseGeometry(geom)  # the scene holds it now
@@ -211,6 +216,15 @@ class EmbreeCaster(RayCaster):
         Trace SOA ray packets of the widest native width by function pointer from the compiled
         loop (default True; falls back to embreex's one-ray ``run`` where unavailable or with
         the environment variable ``SIM_EMBREE_PACKETS=0``). Same triangles and ranges.
+    build_quality : {"medium", "low", "high"}, optional
+        Embree's BVH build quality (``rtcSetSceneBuildQuality`` and
+        ``rtcSetGeometryBuildQuality``; default "medium", Embree's own default). "low" builds
+        a 2048^2 DEM mesh ~3x faster and traces it ~1.3x slower. A speed setting only: with a
+        DEM grid's ``refine``, the walk to the triangle the float64 ray crosses makes the hits
+        the same bit for bit, except that a ray through a mesh vertex (to rounding) may get
+        another triangle of that vertex (same point, range within 1e-11 m). Applied with
+        packets and the fast load (Embree's C API); embreex's one-ray route keeps Embree's
+        default.
 
     Attributes
     ----------
@@ -224,10 +238,13 @@ class EmbreeCaster(RayCaster):
     _python_threads = True
 
     def __init__(self, vertices_local, faces, origin_body_m, *, robust: bool = True, fast_load: bool = True,
-                 packets: bool = True, **kwargs):
+                 packets: bool = True, build_quality: str = "medium", **kwargs):
+        if build_quality not in BUILD_QUALITIES:
+            raise ValueError(f"build_quality must be one of {tuple(BUILD_QUALITIES)}, got {build_quality!r}")
         self.robust = bool(robust)
         self.fast_load = bool(fast_load)
         self.packets = bool(packets)
+        self.build_quality = build_quality
         super().__init__(vertices_local, faces, origin_body_m, **kwargs)
 
     def _load(self) -> None:
@@ -251,7 +268,8 @@ class EmbreeCaster(RayCaster):
             self._qargs[0], self._qargs[1] = _QUERY_COHERENT, _FEATURE_ALL
             self._qargs[16], self._qargs[17] = 0, _FEATURE_ALL
         self.fast_load = bool(self.fast_load) and _fast_attach(self._scene, self._device, self.vertices_local,
-                                                                self.faces)
+                                                                self.faces,
+                                                                build_quality=BUILD_QUALITIES[self.build_quality])
         if not self.fast_load:
             self._mesh = TriangleMesh(self._scene, self.vertices_local, self.faces)
 
@@ -262,6 +280,7 @@ class EmbreeCaster(RayCaster):
             # calls without the GIL, so Python threads (kernel loading, the onboard map, imports)
             # keep running while Embree builds the BVH. The same call run() makes, the same BVH.
             lib = _embree_c()
+            lib.rtcSetSceneBuildQuality(self._scene_ptr, BUILD_QUALITIES[self.build_quality])
             lib.rtcCommitScene(self._scene_ptr)
             err = lib.rtcGetDeviceError(self._dev_ptr)
             if err != 0:  # pragma: no cover - out of memory

@@ -24,6 +24,7 @@ from sim.terrain.synthetic_map import SyntheticMapSpec, synthetic_heights, synth
 from sim.terrain.tiles import DEFAULT_HEIGHT_BOUNDS_M, TiledTerrain, tiling_needed
 
 __all__ = ["DemFile", "TerrainSource", "TerrainModel", "terrain_source", "terrain_seed", "load_dem", "tiled_terrain",
+           "bvh_quality_for", "AUTO_LOW_BVH_RAYS_PER_TRIANGLE",
            "dem_extent_px", "use_tiling", "scene_memory_limit_bytes",
            "prepare_terrain"]
 
@@ -79,6 +80,8 @@ class TerrainSource:
         Ray-casting backend (``raycast.backend``).
     n_threads : int or None
         Threads (None: every core).
+    bvh_quality : {"low", "medium", "high"}
+        Embree BVH build quality (``raycast.bvh_quality`` resolved by :func:`bvh_quality_for`).
     """
 
     file: DemFile | None
@@ -93,6 +96,11 @@ class TerrainSource:
     height_bounds_m: tuple[float, float] | None
     backend: str
     n_threads: int | None
+    bvh_quality: str = "medium"
+
+    def caster_options(self) -> dict:
+        """Backend options of :func:`sim.raycast.make_caster` for this source's casters."""
+        return {"build_quality": self.bvh_quality} if self.backend == "embree" else {}
 
     @property
     def label(self) -> str:
@@ -137,6 +145,25 @@ def terrain_seed(scene) -> int:
     return int(sp.seed) if sp is not None and sp.seed is not None else int(scene.seed)
 
 
+#: ``raycast.bvh_quality = "auto"`` builds a low-quality BVH below this many rays per triangle:
+#: on this project's 2048^2 benchmark mesh the low build saves ~190 ns per triangle and costs
+#: ~20 ns per ray (wall, 2 threads), so it pays for itself up to ~10 rays per triangle.
+AUTO_LOW_BVH_RAYS_PER_TRIANGLE = 10.0
+
+
+def bvh_quality_for(scene) -> str:
+    """``raycast.bvh_quality`` of a scene, with ``"auto"`` resolved by its ray count.
+
+    Rays: shots x ``lidar.rays_per_beam``; triangles: 2 per pixel of the (windowed) DEM.
+    """
+    q = scene.raycast.bvh_quality
+    if q != "auto":
+        return q
+    rows, cols = dem_extent_px(scene)
+    rays = float(scene.n_pulses) * (1 + len(scene.lidar.beams)) * scene.lidar.rays_per_beam
+    return "low" if rays < AUTO_LOW_BVH_RAYS_PER_TRIANGLE * 2.0 * rows * cols else "medium"
+
+
 def terrain_source(scene) -> TerrainSource:
     """The :class:`TerrainSource` of a scene's ``[dem]``, ``[tiling]`` and ``[raycast]``."""
     d = scene.dem
@@ -150,7 +177,7 @@ def terrain_source(scene) -> TerrainSource:
         max_pixels=int(d.max_pixels), radius_m=float(scene.body.radius_m), extent_px=dem_extent_px(scene),
         tiled=use_tiling(scene), tile_px=int(til.tile_px), memory_limit_bytes=scene_memory_limit_bytes(scene),
         height_bounds_m=None if til.height_bounds_m is None else tuple(float(v) for v in til.height_bounds_m),
-        backend=scene.raycast.backend, n_threads=scene.raycast.threads or None)
+        backend=scene.raycast.backend, n_threads=scene.raycast.threads or None, bvh_quality=bvh_quality_for(scene))
 
 
 def _read_file(source: TerrainSource, window_px, *, max_pixels: int | None = None) -> Dem:
@@ -217,7 +244,7 @@ def tiled_terrain(source: TerrainSource, *, memory_limit_bytes: int | None = Non
     threads = n_threads if n_threads is not None else source.n_threads
     return TiledTerrain(read, geo=geo, full_shape=source.extent_px, tile_px=source.tile_px,
                         memory_limit_bytes=limit // 2, height_bounds_m=bounds, backend=source.backend,
-                        n_threads=threads, source=source.label)
+                        n_threads=threads, source=source.label, caster_options=source.caster_options())
 
 
 @dataclass(eq=False)
@@ -282,5 +309,6 @@ def prepare_terrain(source: TerrainSource, *, dem: Dem | None = None, tiled: boo
         origin = default_origin_body_m(georef)
         mesh = mesh_dem(dem, origin_body_m=origin, refine_origin_body_m=origin, georef=georef, offset_px=offset_px)
     caster = make_caster(mesh.vertices_local, mesh.faces, mesh.origin_body_m, backend=source.backend,
-                         n_threads=source.n_threads, backface_miss=True, refine=mesh.refinement())
+                         n_threads=source.n_threads, backface_miss=True, refine=mesh.refinement(),
+                         **source.caster_options())
     return TerrainModel(dem=dem, mesh=mesh, caster=caster)

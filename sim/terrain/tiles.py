@@ -208,11 +208,14 @@ class TiledTerrain:
         :func:`sim.raycast.make_caster` backend.
     n_threads : int, optional
         Threads per tile cast (default every core).
+    caster_options : dict, optional
+        More :func:`sim.raycast.make_caster` options of the tile casters (e.g. ``build_quality``).
     """
 
     def __init__(self, read_window: Callable, *, geo: Dem, full_shape, tile_px: int = 256,
                  memory_limit_bytes: int = 2 * 10**9, height_bounds_m=DEFAULT_HEIGHT_BOUNDS_M,
-                 backend: str = "embree", n_threads: int | None = None, source: str = "tiled"):
+                 backend: str = "embree", n_threads: int | None = None, source: str = "tiled",
+                 caster_options: dict | None = None):
         rows, cols = (int(v) for v in full_shape)
         if int(tile_px) != tile_px or tile_px < 2:
             raise ValueError(f"tile_px must be an integer >= 2, got {tile_px!r}")
@@ -230,6 +233,7 @@ class TiledTerrain:
         self.height_lo_m, self.height_hi_m = lo, hi
         self.backend = backend
         self.n_threads = int(n_threads or os.cpu_count() or 1)
+        self.caster_options = dict(caster_options or {})
         self.source = source
         self.refine_origin_body_m = default_origin_body_m(geo, (rows, cols))
         self._heights: dict[int, np.ndarray] = {}
@@ -315,7 +319,8 @@ class TiledTerrain:
         mesh = mesh_dem(wdem, refine_origin_body_m=self.refine_origin_body_m, georef=self.geo, offset_px=(ra, ca))
         t1 = time.perf_counter()
         caster = make_caster(mesh.vertices_local, mesh.faces, mesh.origin_body_m, backend=self.backend,
-                             n_threads=self.n_threads, backface_miss=True, refine=mesh.refinement())
+                             n_threads=self.n_threads, backface_miss=True, refine=mesh.refinement(),
+                             **self.caster_options)
         self.stats.mesh_s += t1 - t0
         self.stats.bvh_s += time.perf_counter() - t1
         nbytes = int(caster.vertices_local.nbytes + mesh.vertices_m.nbytes + caster.faces.nbytes
