@@ -52,24 +52,31 @@ def read_toml_file(path: str | Path, *, noun: str, error: type[Exception], prefi
     """
     path = Path(path)
     where = f"{prefix}{path}"
+    unreadable = f"cannot read {noun} file ({{}}); allowed: a readable UTF-8 TOML file"
     try:
         st = os.stat(path)
-        if not stat.S_ISREG(st.st_mode):
-            raise error(f"{where}: the {noun} path is {file_kind(st.st_mode)}; allowed: a regular TOML file")
-        if st.st_size > max_bytes:
-            raise error(f"{where}: {noun} file of {st.st_size} bytes; allowed: at most {max_bytes} bytes "
-                        f"(a {noun} is a few kB of TOML)")
-        with open(path, "rb") as fh:
-            raw = fh.read(max_bytes + 1)
-        if len(raw) > max_bytes:
-            raise error(f"{where}: {noun} file longer than {max_bytes} bytes; allowed: at most {max_bytes} bytes")
-        text = raw.decode("utf-8")
     except FileNotFoundError:
         raise error(f"{where}: {noun} file not found") from None
-    except (OSError, UnicodeDecodeError, ValueError) as err:  # ValueError: NUL byte in the path
-        if isinstance(err, error):
-            raise
-        raise error(f"{where}: cannot read {noun} file ({err}); allowed: a readable UTF-8 TOML file") from None
+    except (OSError, ValueError) as err:  # ValueError: NUL byte in the path
+        raise error(f"{where}: {unreadable.format(err)}") from None
+    if not stat.S_ISREG(st.st_mode):
+        raise error(f"{where}: the {noun} path is {file_kind(st.st_mode)}; allowed: a regular TOML file")
+    if st.st_size > max_bytes:
+        raise error(f"{where}: {noun} file of {st.st_size} bytes; allowed: at most {max_bytes} bytes "
+                    f"(a {noun} is a few kB of TOML)")
+    try:
+        with open(path, "rb") as fh:
+            raw = fh.read(max_bytes + 1)
+    except FileNotFoundError:  # removed since the stat
+        raise error(f"{where}: {noun} file not found") from None
+    except OSError as err:
+        raise error(f"{where}: {unreadable.format(err)}") from None
+    if len(raw) > max_bytes:  # grown since the stat
+        raise error(f"{where}: {noun} file longer than {max_bytes} bytes; allowed: at most {max_bytes} bytes")
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as err:
+        raise error(f"{where}: {unreadable.format(err)}") from None
     try:
         return tomllib.loads(text)
     except tomllib.TOMLDecodeError as err:

@@ -102,15 +102,15 @@ def _grid_faces(rows: int, cols: int, dtype=np.int64) -> tuple[np.ndarray, np.nd
 
     Quad ``(r, c)`` (upper-left vertex ``a = r cols + c``, then ``b = a + 1``, ``c' = a + cols``,
     ``d = c' + 1``) gives faces ``2 q`` = (a, c', b) and ``2 q + 1`` = (b, c', d), which are
-    counter-clockwise in (east, north) for a north-up grid. Each array is one broadcast sum
+    counter-clockwise in (east, north) for a north-up grid. The faces are one broadcast sum
     written in order (no strided passes over the hundreds of MB a 4096^2 grid takes).
     """
     row = (np.arange(rows - 1, dtype=dtype) * cols)[:, None, None]
     col = np.arange(cols - 1, dtype=dtype)[None, :, None]
     corner = np.array([0, cols, 1, 1, cols, cols + 1], dtype=dtype)[None, None, :]
     faces = (row + (col + corner)).reshape(-1, 3)
-    face_pixel = (row.astype(np.int64) + (col.astype(np.int64) + np.zeros((1, 1, 2), np.int64))).reshape(-1)
-    return faces, face_pixel
+    pixel = (row[:, :, 0].astype(np.int64) + col[:, :, 0]).ravel()  # the quads' upper-left vertices
+    return faces, np.repeat(pixel, 2)
 
 
 def default_origin_body_m(dem: Dem, shape: tuple[int, int] | None = None) -> np.ndarray:

@@ -132,10 +132,15 @@ def scene_memory_limit_bytes(scene) -> int:
     return int(float(scene.tiling.memory_limit_gb) * 1e9)
 
 
-def use_tiling(scene, *, memory_limit_bytes: int | None = None) -> bool:
-    """Whether a scene runs tiled (:func:`sim.terrain.tiles.tiling_needed` of its settings)."""
+def use_tiling(scene, *, memory_limit_bytes: int | None = None, extent_px: tuple[int, int] | None = None) -> bool:
+    """Whether a scene runs tiled (:func:`sim.terrain.tiles.tiling_needed` of its settings).
+
+    ``extent_px``: the scene's :func:`dem_extent_px`, when the caller has it (a DEM file is
+    not opened again).
+    """
     limit = memory_limit_bytes if memory_limit_bytes is not None else scene_memory_limit_bytes(scene)
-    return tiling_needed(mode=scene.tiling.mode, extent_px=dem_extent_px(scene), memory_limit_bytes=limit,
+    extent = extent_px if extent_px is not None else dem_extent_px(scene)
+    return tiling_needed(mode=scene.tiling.mode, extent_px=extent, memory_limit_bytes=limit,
                          max_pixels=int(scene.dem.max_pixels))
 
 
@@ -151,15 +156,16 @@ def terrain_seed(scene) -> int:
 AUTO_LOW_BVH_RAYS_PER_TRIANGLE = 10.0
 
 
-def bvh_quality_for(scene) -> str:
+def bvh_quality_for(scene, *, extent_px: tuple[int, int] | None = None) -> str:
     """``raycast.bvh_quality`` of a scene, with ``"auto"`` resolved by its ray count.
 
-    Rays: shots x ``lidar.rays_per_beam``; triangles: 2 per pixel of the (windowed) DEM.
+    Rays: shots x ``lidar.rays_per_beam``; triangles: 2 per pixel of the (windowed) DEM
+    (``extent_px``: its :func:`dem_extent_px`, when the caller has it).
     """
     q = scene.raycast.bvh_quality
     if q != "auto":
         return q
-    rows, cols = dem_extent_px(scene)
+    rows, cols = extent_px if extent_px is not None else dem_extent_px(scene)
     rays = float(scene.n_pulses) * (1 + len(scene.lidar.beams)) * scene.lidar.rays_per_beam
     return "low" if rays < AUTO_LOW_BVH_RAYS_PER_TRIANGLE * 2.0 * rows * cols else "medium"
 
@@ -172,12 +178,14 @@ def terrain_source(scene) -> TerrainSource:
             if d.synthetic is not None else None)
     file = (DemFile(path=Path(d.path), band=int(d.band), scale=d.scale, offset=d.offset, vertical=d.vertical)
             if d.synthetic is None else None)
+    extent = dem_extent_px(scene)  # opens a DEM file once for the three uses below
     return TerrainSource(
         file=file, synthetic=spec, window_px=None if d.window_px is None else tuple(int(v) for v in d.window_px),
-        max_pixels=int(d.max_pixels), radius_m=float(scene.body.radius_m), extent_px=dem_extent_px(scene),
-        tiled=use_tiling(scene), tile_px=int(til.tile_px), memory_limit_bytes=scene_memory_limit_bytes(scene),
+        max_pixels=int(d.max_pixels), radius_m=float(scene.body.radius_m), extent_px=extent,
+        tiled=use_tiling(scene, extent_px=extent), tile_px=int(til.tile_px), memory_limit_bytes=scene_memory_limit_bytes(scene),
         height_bounds_m=None if til.height_bounds_m is None else tuple(float(v) for v in til.height_bounds_m),
-        backend=scene.raycast.backend, n_threads=scene.raycast.threads or None, bvh_quality=bvh_quality_for(scene))
+        backend=scene.raycast.backend, n_threads=scene.raycast.threads or None,
+        bvh_quality=bvh_quality_for(scene, extent_px=extent))
 
 
 def _read_file(source: TerrainSource, window_px, *, max_pixels: int | None = None) -> Dem:
