@@ -399,3 +399,37 @@ def test_cross_backend_ulcn2005(ulcn):
     hits = _compare_backends(v, f, origin, np.concatenate([o1, o2]), np.concatenate([d1, d2]),
                              label="ULCN2005")
     assert 0.5 < hits.hit.mean() < 1.0
+
+
+OPEN3D_EXIT_SCRIPT = """
+import gc, sys
+import numpy as np
+from sim.raycast import make_caster
+v = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0]], np.float32)
+c = make_caster(v, np.array([[0, 1, 2]]), np.zeros(3), backend="open3d")
+org, d = np.array([[0.2, 0.2, 1.0]] * 5, np.float32), np.array([[0, 0, -1.0]] * 5, np.float32)
+t, prim = c._cast_f32(org, d, np.full(5, 10.0, np.float32))
+assert t.flags.owndata and prim.flags.owndata and np.all(prim == 0)
+
+class Holder:
+    pass
+
+h = Holder()
+h.me, h.t, h.hits = h, t, c.cast(org.astype(float), d.astype(float))
+del h, t, prim
+gc.freeze()  # as sim's console_main does: the cycle is never collected
+sys.exit(0)
+"""
+
+
+def test_open3d_outputs_own_their_memory_so_a_kept_result_does_not_fail_the_exit():
+    """open3d ends a process with exit code 1 when a tensor it allocated is still alive at exit
+    (its leak check); our open3d casts copy their outputs, so a result still referenced at exit
+    (here from a frozen cycle, as sim's CLI leaves garbage) does not turn a successful run into
+    exit 1 (seen once in CI from `sim compile`)."""
+    import subprocess
+    import sys
+
+    r = subprocess.run([sys.executable, "-c", OPEN3D_EXIT_SCRIPT], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "Memory Statistics" not in r.stdout + r.stderr

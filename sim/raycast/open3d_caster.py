@@ -47,7 +47,10 @@ class Open3dCaster(RayCaster):
     def _cast_f32(self, org, dirs, tfar):
         rays = np.ascontiguousarray(np.concatenate([org, dirs], axis=1), dtype=np.float32)
         res = self._scene.cast_rays(self._o3c.Tensor.from_numpy(rays), nthreads=self.n_threads)
-        t = res["t_hit"].numpy()
+        # copies: no numpy view keeps open3d's tensor memory alive after this call (one left at
+        # exit, e.g. in a cycle the interpreter never collects, makes open3d's leak check end
+        # the process with exit code 1)
+        t = res["t_hit"].numpy().copy()
         prim = res["primitive_ids"].numpy().astype(np.int32)  # uint32 (invalid id: 2**32 - 1)
         # no per-ray tfar in open3d: apply it here (tfar < 0 marks rays that miss the box)
         prim[~(t <= tfar) | (prim >= self.n_faces) | (prim < 0)] = -1
