@@ -15,36 +15,20 @@ import sys
 from pathlib import Path
 
 import pytest
+from conftest import tiny_campaign_scene
 
 REPO = Path(__file__).resolve().parents[1]
 SIM = [sys.executable, "-m", "sim"]
 
-PC_SCENE = """\
-schema_version = 1
-name = "pc"
-seed = 3
-duration_s = 0.1
-[dem.synthetic]
-pixel_size_m = 20.0
-size_px = [128, 128]
-center_lat_deg = -85.0
-center_lon_deg = 45.0
-[trajectory]
-kind = "linear"
-start_lat_deg = -85.0
-start_lon_deg = 45.0
-start_altitude_m = 5000.0
-heading_deg = 180.0
-ground_speed_mps = 200.0
-vertical_speed_mps = 0.0
-pitch_deg = 10.0
+#: A photon-counting run with per-ray output on the suite's small synthetic pass.
+PC_SCENE = tiny_campaign_scene("pc", extra="""
 [lidar]
 detector = "photon_counting"
 threshold_pe = 2.0
 rays_per_beam = 19
 [output]
 per_ray = true
-"""
+""")
 
 
 def _run(args, cache: Path, *, debug: bool = False) -> subprocess.CompletedProcess:
