@@ -25,9 +25,9 @@ Backends
     Embree 4 through :mod:`embreex` (:mod:`sim.raycast.embree_caster`). embreex builds the
     scene; the rays go to Embree as SOA ray packets (``rtcIntersect8`` on AVX2, 16 with
     AVX-512, 4 with SSE) through raw function pointers of the libembree4 that embreex loaded,
-    called from the compiled per-ray loop (:func:`sim.raycast._kernels.cast_packets`), so the
-    float64 clipping, the packet and the float64 refinement of each group of rays happen in
-    one pass without the GIL. Where that route is not available (unknown embreex object
+    called from the compiled loop (:func:`sim.raycast._packets.cast_packets`), so the float64
+    clipping, the packets and the float64 refinement of each block of rays happen in one pass
+    without the GIL, in vectorised loops. Where that route is not available (unknown embreex object
     layout, or ``SIM_EMBREE_PACKETS=0``) the rays go through embreex's ``run``
     (``rtcIntersect1`` per ray, same hits).
 ``"open3d"``
@@ -83,8 +83,8 @@ _WARM_UP: dict[str, threading.Thread] = {}
 def warm_up(backend: str = "embree") -> threading.Thread:
     """Load the compiled ray kernels a backend's casts use, in a background thread.
 
-    Embree with ray packets casts through :func:`sim.raycast._kernels.cast_packets` alone (the
-    per-ray loops are compiled into it); the other routes call
+    Embree with ray packets casts through :func:`sim.raycast._packets.cast_packets` alone (its
+    block loops are compiled into it); the other routes call
     :func:`~sim.raycast._kernels.prepare_rays` and :func:`~sim.raycast._kernels.refine_hits`.
     Only those kernels are loaded, with the argument types of the real calls, so nothing is
     compiled twice on a machine's first run. Importing numba and loading the cached machine

@@ -1,30 +1,19 @@
-"""Compiled per-ray loops of :class:`sim.raycast.RayCaster`, and the Embree packet loop.
+"""Compiled per-ray loops of :class:`sim.raycast.RayCaster`: the float64 work around a backend call.
 
 The float64 work before and after a backend call (normalise, clip to the mesh box, round to
 float32; then refine the range on the hit facet's plane, orient its normal, place the hit) is
 one pass over the rays each (:func:`prepare_rays`, :func:`refine_hits`), compiled with
 :mod:`numba` (``nogil``, so the caster's worker threads run them in parallel; ``cache``, so
-only the first run on a machine compiles). They run
-
-* around a backend call that takes a whole chunk of float32 rays (open3d, embreex's ``run``);
-* or, for Embree, inside :func:`cast_packets`, on each group of ``width`` (4, 8 or 16)
-  consecutive rays: prepared in float64, handed to Embree's ``rtcIntersect{4,8,16}`` as one
-  SOA ray packet through a raw function pointer of the libembree4 that embreex loaded
-  (:func:`_call_c4`; no compiled extension of our own), and refined while still in cache.
+only the first run on a machine compiles). They run around a backend call that takes a whole
+chunk of float32 rays (open3d, embreex's ``run``). Embree ray packets run the same arithmetic
+in blocks, vectorised, around each packet (:mod:`sim.raycast._packets`); both use the walk to
+the triangle the float64 ray crosses, :func:`_crossed_face`.
 
 The arithmetic is the one :mod:`sim.raycast` documents, in IEEE float64 without fast-math, so
-the results do not depend on the thread count or the chunking (packets are always the same
-groups of rays counted from the start of a batch). Packets are traced with Embree's coherent
-flag unless their rays span several direction octants or have a near-zero direction component
-(:func:`_fill_packet`), where Embree 4.4's coherent traversal can miss hits.
+the results do not depend on the thread count or the chunking.
 
 Doing the same with numpy takes ~25 array passes over each chunk and cost as much as the
 ray tracing itself; the fused loops cost ~15 ns per ray each.
-
-References
-----------
-.. [1] Intel Embree 4 API, ``rtcIntersect4/8/16`` and ``RTCRayHit16`` (ray packet layout),
-   https://github.com/RenderKit/embree/blob/master/doc/src/api/rtcIntersect16.md
 """
 
 from __future__ import annotations
@@ -32,60 +21,9 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from llvmlite import ir
-from numba import njit, types
-from numba.extending import intrinsic
+from numba import njit
 
-__all__ = ["prepare_rays", "refine_hits", "cast_packets", "intersect_packets", "packet_layout"]
-
-_INVALID_ID = 0xFFFFFFFF
-#: Bytes from the coherent to the incoherent ``RTCIntersectArguments`` in the query buffer.
-_QARGS_STRIDE = 64
-#: Smallest direction component of a ray traced in a coherent packet.
-_COHERENT_MIN_COMPONENT = 1e-6
-
-
-def packet_layout(width: int) -> dict[str, int]:
-    """Offsets (in 4-byte words) of the fields of Embree's ``RTCRayHit{4,8,16}``.
-
-    Parameters
-    ----------
-    width : {4, 8, 16}
-        Packet width.
-
-    Returns
-    -------
-    dict
-        Field name -> word offset, plus ``"words"``: words to allocate (the hit part has room
-        for ``instPrimID`` of Embree builds with instance arrays).
-    """
-    names = ("org_x", "org_y", "org_z", "tnear", "dir_x", "dir_y", "dir_z", "time", "tfar", "mask", "id", "flags",
-             "Ng_x", "Ng_y", "Ng_z", "u", "v", "primID", "geomID", "instID", "instPrimID")
-    out = {n: k * width for k, n in enumerate(names)}
-    out["words"] = (len(names) + 3) * width
-    return out
-
-
-@intrinsic
-def _call_c4(typingctx, fn, a, b, c, d):  # pragma: no cover - compiled
-    """Call the C function at address ``fn`` as ``void fn(void*, void*, void*, void*)``.
-
-    All five arguments are integers (addresses). The address is a run-time value, so the
-    calling loop stays cacheable (a ctypes function object would be baked in as a constant).
-    """
-    for t in (fn, a, b, c, d):
-        if not isinstance(t, types.Integer):
-            return None
-    sig = types.void(fn, a, b, c, d)
-
-    def codegen(context, builder, signature, args):
-        i8p = ir.IntType(8).as_pointer()
-        fnty = ir.FunctionType(ir.VoidType(), [i8p] * 4)
-        f = builder.inttoptr(args[0], fnty.as_pointer())
-        builder.call(f, [builder.inttoptr(x, i8p) for x in args[1:]])
-        return context.get_dummy_value()
-
-    return sig, codegen
+__all__ = ["prepare_rays", "refine_hits"]
 
 
 @njit(nogil=True, cache=True)
@@ -342,161 +280,3 @@ def refine_hits(o, dn, ts, t32, prim32, uv32, faces, verts, ref_origin, grid, fa
             for k in range(3):
                 normal_out[i, k] = nan
                 point_out[i, k] = nan
-
-
-@njit(nogil=True, cache=True, error_model="numpy")
-def _fill_packet_common(rh_u, width, lay_mask, lay_id, lay_flags, lay_prim, lay_geom, lay_inst):  # pragma: no cover
-    for k in range(width):
-        rh_u[lay_mask + k] = _INVALID_ID
-        rh_u[lay_id + k] = 0
-        rh_u[lay_flags + k] = 0
-        rh_u[lay_prim + k] = _INVALID_ID
-        rh_u[lay_geom + k] = _INVALID_ID
-        rh_u[lay_inst + k] = _INVALID_ID
-
-
-@njit(nogil=True, cache=True, error_model="numpy")
-def _fill_packet(rh_f, rh_u, valid, width, m, org32, dir32, tfar):  # pragma: no cover - compiled
-    """Copy ``m <= width`` float32 rays into the SOA packet and set the lane mask.
-
-    Returns
-    -------
-    int
-        The number of active lanes (``tfar >= 0``), negated when the packet must be traced
-        as incoherent: its active rays span more than one direction octant or have a direction
-        component below ``_COHERENT_MIN_COMPONENT`` in magnitude. (Embree 4.4's coherent
-        packet traversal misses such rays: a ray with a 4e-19 direction component among rays
-        of the other sign went through a triangle's interior.)
-    """
-    w = width
-    active = 0
-    octant = -1
-    coherent = True
-    for k in range(w):
-        valid[k] = 0
-        if k >= m:
-            continue
-        for c in range(3):
-            rh_f[c * w + k] = org32[k, c]
-            rh_f[(4 + c) * w + k] = dir32[k, c]
-        rh_f[3 * w + k] = 0.0
-        rh_f[7 * w + k] = 0.0
-        rh_f[8 * w + k] = tfar[k]
-        rh_u[17 * w + k] = _INVALID_ID
-        rh_u[18 * w + k] = _INVALID_ID
-        if tfar[k] >= 0.0:
-            valid[k] = -1
-            active += 1
-            dx, dy, dz = dir32[k, 0], dir32[k, 1], dir32[k, 2]
-            oc = (dx < 0.0) + 2 * (dy < 0.0) + 4 * (dz < 0.0)
-            if octant < 0:
-                octant = oc
-            elif oc != octant:
-                coherent = False
-            if min(abs(dx), abs(dy), abs(dz)) < _COHERENT_MIN_COMPONENT:
-                coherent = False
-    return active if coherent else -active
-
-
-@njit(nogil=True, cache=True, error_model="numpy")
-def cast_packets(fn, scene, qargs, width, o, d, t_min, t_max, origin, lo, hi, far_f32, faces, verts, ref_origin,
-                 grid, face_slot, slot_face, extent_m, backface_miss, rh_f, rh_u, valid, lane, range_out, prim_out,
-                 normal_out, point_out):  # pragma: no cover
-    """The whole float64 cast of one piece of rays, ``width`` rays per Embree packet call.
-
-    Parameters
-    ----------
-    fn : int
-        Address of ``rtcIntersect{width}`` (``void(const int*, RTCScene, RTCRayHit{width}*,
-        RTCIntersectArguments*)``).
-    scene, qargs : int
-        Addresses of the committed ``RTCScene`` and of two ``RTCIntersectArguments``
-        ``_QARGS_STRIDE`` bytes apart (coherent, incoherent).
-    width : {4, 8, 16}
-        Packet width.
-    o, d, t_min, t_max, origin, lo, hi, far_f32
-        As :func:`prepare_rays`.
-    faces, verts, ref_origin, grid, face_slot, slot_face, extent_m, backface_miss
-        As :func:`refine_hits`.
-    rh_f, rh_u : (packet_layout(width)["words"],) float32 and uint32 views of one buffer
-        aligned to 64 bytes: the ray packet.
-    valid : (width,) int32, aligned to 64 bytes
-        Packet lane mask (-1 active, 0 inactive).
-    lane : (nb, 7) float64
-        Scratch: local origin, unit direction and start distance of a block of ``nb`` rays
-        (a multiple of ``width``) prepared and refined at a time.
-    range_out, prim_out, normal_out, point_out
-        As :func:`refine_hits`, (n,) and (n, 3).
-
-    Returns
-    -------
-    int
-        Index of the first zero direction (nothing cast from its packet on), or -1.
-    """
-    n = o.shape[0]
-    w = width
-    tfar_off, prim_off, geom_off = 8 * w, 17 * w, 18 * w
-    rh_addr, v_addr = rh_f.ctypes.data, valid.ctypes.data
-    _fill_packet_common(rh_u, w, 9 * w, 10 * w, 11 * w, prim_off, geom_off, 19 * w)
-    nb = lane.shape[0]  # rays prepared and refined per call of the per-ray loops (a multiple of w)
-    o_l, dn, ts = lane[:, 0:3], lane[:, 3:6], lane[:, 6]
-    org32, dir32 = np.empty((nb, 3), np.float32), np.empty((nb, 3), np.float32)
-    tfar, t32, prim = np.empty(nb, np.float32), np.empty(nb, np.float32), np.empty(nb, np.int32)
-    uv = np.empty((nb, 2), np.float32)
-    u_off, v_off = 15 * w, 16 * w
-    for b0 in range(0, n, nb):
-        b1 = min(n, b0 + nb)
-        m = b1 - b0
-        bad = prepare_rays(o[b0:b1], d[b0:b1], t_min[b0:b1], t_max[b0:b1], origin, lo, hi, far_f32, o_l[:m], dn[:m],
-                           ts[:m], org32[:m], dir32[:m], tfar[:m])
-        if bad >= 0:
-            return b0 + bad
-        for k0 in range(0, m, w):  # packets: groups of w rays counted from the piece start
-            k1 = min(m, k0 + w)
-            active = _fill_packet(rh_f, rh_u, valid, w, k1 - k0, org32[k0:k1], dir32[k0:k1], tfar[k0:k1])
-            if active:
-                _call_c4(fn, v_addr, scene, rh_addr, qargs if active > 0 else qargs + _QARGS_STRIDE)
-            for k in range(k1 - k0):
-                t32[k0 + k] = rh_f[tfar_off + k]
-                uv[k0 + k, 0], uv[k0 + k, 1] = rh_f[u_off + k], rh_f[v_off + k]
-                prim[k0 + k] = (np.int32(rh_u[prim_off + k]) if valid[k] != 0 and rh_u[geom_off + k] != _INVALID_ID
-                                else -1)
-        refine_hits(o[b0:b1], dn[:m], ts[:m], t32[:m], prim[:m], uv[:m], faces, verts, ref_origin, grid, face_slot,
-                    slot_face, t_min[b0:b1], t_max[b0:b1], extent_m, backface_miss, range_out[b0:b1],
-                    prim_out[b0:b1], normal_out[b0:b1], point_out[b0:b1])
-    return -1
-
-
-@njit(nogil=True, cache=True, error_model="numpy")
-def intersect_packets(fn, scene, qargs, width, org32, dir32, tfar32, rh_f, rh_u, valid, t_out, prim_out):  # pragma: no cover
-    """Embree packets over float32 rays alone (the backend call, no float64 work).
-
-    Parameters
-    ----------
-    fn, scene, qargs, width, rh_f, rh_u, valid
-        As :func:`cast_packets`.
-    org32, dir32 : (n, 3) float32
-        Local-frame ray origins [m] and unit directions.
-    tfar32 : (n,) float32
-        Ray lengths [m]; negative: inactive (a miss).
-    t_out : (n,) float32, out
-        Hit distance [m] (``tfar32`` on a miss).
-    prim_out : (n,) int32, out
-        Hit triangle, -1 on a miss.
-    """
-    n = org32.shape[0]
-    w = width
-    tfar, prim_off, geom_off = 8 * w, 17 * w, 18 * w
-    rh_addr, v_addr = rh_f.ctypes.data, valid.ctypes.data
-    _fill_packet_common(rh_u, w, 9 * w, 10 * w, 11 * w, prim_off, geom_off, 19 * w)
-    for i0 in range(0, n, w):
-        i1 = min(n, i0 + w)
-        active = _fill_packet(rh_f, rh_u, valid, w, i1 - i0, org32[i0:i1], dir32[i0:i1], tfar32[i0:i1])
-        if active:
-            _call_c4(fn, v_addr, scene, rh_addr, qargs if active > 0 else qargs + _QARGS_STRIDE)
-        for k in range(w):
-            i = i0 + k
-            if i >= n:
-                break
-            t_out[i] = rh_f[tfar + k]
-            prim_out[i] = np.int32(rh_u[prim_off + k]) if valid[k] != 0 and rh_u[geom_off + k] != _INVALID_ID else -1

@@ -160,13 +160,24 @@ def _check_mesh(vertices_local, faces, origin_body_m):
     return v32, f32, o.copy()
 
 
-def check_rays(origins_body_m, dirs_body, *, max_range_m, min_range_m):
+def check_rays(origins_body_m, dirs_body, *, max_range_m, min_range_m, finite: bool = True,
+               compact_limits: bool = False):
     """Validate a ray batch: (n, 3) finite origins and directions, per-ray range limits.
+
+    Parameters
+    ----------
+    origins_body_m, dirs_body : (n, 3) array_like
+    max_range_m, min_range_m : float or (n,) array_like
+    finite : bool, optional
+        Check that origins and directions are finite here (default True; False for a caster
+        whose compiled loop checks them as it reads them).
+    compact_limits : bool, optional
+        Return a scalar limit as a (1,) array instead of broadcasting it to (n,).
 
     Returns
     -------
     o, d : (n, 3) float64
-    t_min, t_max : (n,) float64
+    t_min, t_max : (n,) float64, or (1,) with ``compact_limits`` for a scalar limit
     """
     o = np.asarray(origins_body_m, dtype=np.float64)
     d = np.asarray(dirs_body, dtype=np.float64)
@@ -175,23 +186,31 @@ def check_rays(origins_body_m, dirs_body, *, max_range_m, min_range_m):
     if d.shape != o.shape:
         raise ValueError(f"dirs_body must have shape {o.shape}, got {d.shape}")
     # a finite sum proves every element finite (NaN and inf propagate), in one cheap pass
-    if not (np.isfinite(o.sum()) or np.all(np.isfinite(o))) or \
-            not (np.isfinite(d.sum()) or np.all(np.isfinite(d))):
+    if finite and (not (np.isfinite(o.sum()) or np.all(np.isfinite(o)))
+                   or not (np.isfinite(d.sum()) or np.all(np.isfinite(d)))):
         raise ValueError("origins_body_m and dirs_body must be finite")
     n = o.shape[0]
     # C order for the compiled chunk loops (a broadcast origin becomes a real array here)
     o, d = np.ascontiguousarray(o), np.ascontiguousarray(d)
-    return o, d, _per_ray(min_range_m, n, "min_range_m"), _per_ray(max_range_m, n, "max_range_m")
+    return (o, d, _per_ray(min_range_m, n, "min_range_m", compact_limits),
+            _per_ray(max_range_m, n, "max_range_m", compact_limits))
 
 
-def _per_ray(value, n: int, name: str) -> np.ndarray:
-    """Broadcast a scalar or (n,) range limit to a float64 (n,) array."""
+def _per_ray(value, n: int, name: str, compact: bool = False) -> np.ndarray:
+    """Broadcast a scalar or (n,) range limit to a float64 (n,) array ((1,) for a scalar if ``compact``)."""
     a = np.asarray(value, dtype=np.float64)
     if a.ndim != 0 and a.shape != (n,):
         raise ValueError(f"{name} must be a scalar or have shape ({n},), got {a.shape}")
     if not a.min(initial=0.0) >= 0.0:  # np.min propagates NaN
         raise ValueError(f"{name} must be >= 0 and not NaN")
-    return np.full(n, float(a)) if a.ndim == 0 else np.ascontiguousarray(a)
+    if a.ndim == 0:
+        return np.full(1 if compact else n, float(a))
+    return np.ascontiguousarray(a)
+
+
+class _BadRay(ValueError):
+    """A compiled loop met a non-finite or zero-direction ray (:meth:`RayCaster.cast` re-checks
+    the batch to name the problem)."""
 
 
 def slab_interval(o_l: np.ndarray, d: np.ndarray, lo: np.ndarray, hi: np.ndarray):
@@ -255,6 +274,9 @@ class RayCaster(abc.ABC):
     #: Whether cast() should split batches over Python threads (backend releases the GIL
     #: and is single-threaded per call) rather than leave threading to the backend.
     _python_threads: bool = False
+    #: Whether :meth:`_cast_piece` checks for finite origins and directions itself (and takes
+    #: a scalar range limit as a (1,) array), raising :class:`_BadRay`.
+    _kernel_checks_rays: bool = False
 
     def __init__(
         self,
@@ -367,15 +389,17 @@ class RayCaster(abc.ABC):
            intersection," J. Graphics Tools 2(1), 21-28 (1997),
            doi:10.1080/10867651.1997.10487468.
         """
+        own_checks = self._kernel_checks_rays
         o, d, t_min, t_max = check_rays(origins_body_m, dirs_body, max_range_m=max_range_m,
-                                        min_range_m=min_range_m)
+                                        min_range_m=min_range_m, finite=not own_checks, compact_limits=own_checks)
         n = o.shape[0]
         # every element is written by the chunk kernels (NaN / -1 on a miss)
         range_m, prim_id = np.empty(n), np.empty(n, dtype=np.int64)
         normal, point = np.empty((n, 3)), np.empty((n, 3))
 
         def run(s: slice) -> None:
-            self._cast_piece(o[s], d[s], t_min[s], t_max[s],
+            self._cast_piece(o[s], d[s], t_min if t_min.shape[0] != n else t_min[s],
+                             t_max if t_max.shape[0] != n else t_max[s],
                              out=(range_m[s], prim_id[s], normal[s], point[s]))
 
         k = self.n_threads if self._python_threads else 1
@@ -385,11 +409,15 @@ class RayCaster(abc.ABC):
         piece = max(1, min(self.chunk_rays, -(-n // k)))
         piece = -(-piece // _PIECE_ALIGN) * _PIECE_ALIGN
         pieces = [slice(a, min(n, a + piece)) for a in range(0, n, piece)]
-        if k == 1 or len(pieces) == 1:
-            for s in pieces:
-                run(s)
-        else:
-            list(thread_pool(k).map(run, pieces))
+        try:
+            if k == 1 or len(pieces) == 1:
+                for s in pieces:
+                    run(s)
+            else:
+                list(thread_pool(k).map(run, pieces))
+        except _BadRay:
+            check_rays(o, d, max_range_m=max_range_m, min_range_m=min_range_m)  # names a non-finite value
+            raise ValueError("dirs_body must be non-zero vectors") from None
         return RayHits(hit=prim_id >= 0, range_m=range_m, point_body_m=point,
                        normal_body=normal, prim_id=prim_id)
 

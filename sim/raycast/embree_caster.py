@@ -3,7 +3,7 @@
 embreex builds the device and the scene; the terrain mesh is attached with two vectorised
 buffer copies through Embree's C API (:func:`_fast_attach`), and the rays are traced as
 ray packets (``rtcIntersect4/8/16``, the widest the CPU runs natively) by raw function pointer
-from a compiled loop (:func:`sim.raycast._kernels.cast_packets`). Both use the C API of the
+from a compiled loop (:func:`sim.raycast._packets.cast_packets`). Both use the C API of the
 very libembree4 that embreex loaded (found in ``/proc/self/maps``), through :mod:`ctypes`
 for set-up and as plain addresses inside the loop; no compiled extension of our own.
 embreex itself only exposes ``rtcIntersect1`` one ray at a time (``EmbreeScene.run``), which
@@ -25,15 +25,12 @@ import os
 
 import numpy as np
 
-from sim.raycast.base import FAR_F32, RayCaster
+from sim.raycast.base import FAR_F32, RayCaster, _BadRay
 
 __all__ = ["EmbreeCaster"]
 
 #: ``RTC_DEVICE_PROPERTY_NATIVE_RAY{4,8,16}_SUPPORTED``
 _NATIVE_RAY_PROPERTY = {16: 34, 8: 33, 4: 32}
-#: Rays prepared / refined per call of the per-ray loops inside the packet loop (a multiple
-#: of 16): amortises the calls, stays in the L1/L2 cache.
-_BLOCK_RAYS = 256
 #: ``RTCBuildQuality`` values of the ``build_quality`` option.
 BUILD_QUALITIES = {"low": 0, "medium": 1, "high": 2}
 #: ``RTC_RAY_QUERY_FLAG_COHERENT`` (Embree 4), ``RTC_FEATURE_FLAG_ALL``
@@ -175,19 +172,18 @@ def _aligned(nbytes: int, align: int = 64) -> np.ndarray:
 
 
 def _packet_scratch(width: int):
-    """Per-call buffers of :func:`sim.raycast._kernels.cast_packets`: the ray packet (float32
-    and uint32 views), the lane mask and the float64 lane scratch."""
-    from sim.raycast._kernels import packet_layout
+    """Per-call buffers of :func:`sim.raycast._packets.cast_packets`: the ray packet (float32
+    and uint32 views) and the lane mask."""
+    from sim.raycast._packets import packet_layout
 
     buf = _aligned(4 * packet_layout(width)["words"])
-    return (buf.view(np.float32), buf.view(np.uint32), _aligned(4 * width).view(np.int32),
-            np.empty((_BLOCK_RAYS, 7)))
+    return buf.view(np.float32), buf.view(np.uint32), _aligned(4 * width).view(np.int32)
 
 
 def warm_up_packets() -> None:
-    """Compile (first run on a machine) or load :func:`~sim.raycast._kernels.cast_packets` with
+    """Compile (first run on a machine) or load :func:`~sim.raycast._packets.cast_packets` with
     the argument types :class:`EmbreeCaster` uses, on an empty batch (Embree is not called)."""
-    from sim.raycast._kernels import cast_packets
+    from sim.raycast._packets import cast_packets
 
     e3, e1 = np.empty((0, 3)), np.empty(0)
     box = np.array([-1.0, -1.0, -1.0]), np.array([1.0, 1.0, 1.0])
@@ -259,11 +255,12 @@ class EmbreeCaster(RayCaster):
         handles = _scene_handles(self._scene, self._device)
         self._route = _packet_route(handles[1]) if (self.packets and handles) else None
         self.packets = self._route is not None
+        self._kernel_checks_rays = self.packets
         self.packet_width = self._route[0] if self._route else 1
         if self._route:
             self._scene_ptr, self._dev_ptr = handles
             # two RTCIntersectArguments (zeroed: no context, filter or callbacks), 64 bytes
-            # apart: coherent, then incoherent (see sim.raycast._kernels._fill_packet)
+            # apart: coherent, then incoherent (see sim.raycast._packets._fill_packet)
             self._qargs = _aligned(128).view(np.uint32)
             self._qargs[0], self._qargs[1] = _QUERY_COHERENT, _FEATURE_ALL
             self._qargs[16], self._qargs[17] = 0, _FEATURE_ALL
@@ -294,25 +291,25 @@ class EmbreeCaster(RayCaster):
     def _cast_piece(self, o, d, t_min, t_max, *, out) -> None:
         if not self.packets:
             return super()._cast_piece(o, d, t_min, t_max, out=out)
-        from sim.raycast._kernels import cast_packets
+        from sim.raycast._packets import cast_packets
 
         width, fn = self._route
         bad = cast_packets(fn, self._scene_ptr, self._qargs.ctypes.data, width, o, d, t_min, t_max,
                            self.origin_body_m, self._lo, self._hi, FAR_F32, self.faces, *self._refine,
                            self._extent_m, self.backface_miss, *_packet_scratch(width), *out)
         if bad >= 0:
-            raise ValueError("dirs_body must be non-zero vectors")
+            raise _BadRay(f"ray {bad} of the piece is not finite or has a zero direction")
         return None
 
     def _cast_f32(self, org, dirs, tfar):
         if self.packets:
-            from sim.raycast._kernels import intersect_packets
+            from sim.raycast._packets import intersect_packets
 
             width, fn = self._route
             m = org.shape[0]
             t, prim = np.empty(m, np.float32), np.empty(m, np.int32)
             intersect_packets(fn, self._scene_ptr, self._qargs.ctypes.data, width, org, dirs, tfar,
-                              *_packet_scratch(width)[:3], t, prim)
+                              *_packet_scratch(width), t, prim)
             return t, prim
         # embreex overwrites `dists` with the hit distances (and keeps them where it misses).
         res = self._scene.run(org, dirs, dists=tfar, output=1)

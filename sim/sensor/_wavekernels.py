@@ -64,7 +64,7 @@ NDTRI_ADDRESS = _ndtri_address()
 @intrinsic
 def _call_dd(typingctx, fn, x):  # pragma: no cover - compiled
     """``double fn(double x, int 0)`` for the C function at address ``fn`` (an integer argument,
-    so the calling loop stays cacheable; see :func:`sim.raycast._kernels._call_c4`)."""
+    so the calling loop stays cacheable; see :func:`sim.raycast._packets._call_c4`)."""
     if not isinstance(fn, types.Integer) or not isinstance(x, types.Float):
         return None
     sig = types.float64(fn, types.float64)

@@ -1,0 +1,468 @@
+"""Embree ray packets from compiled code: the packet layout, the call by address, and the whole
+float64 cast of :class:`sim.raycast.EmbreeCaster` around them (:func:`cast_packets`).
+
+:func:`cast_packets` takes the rays of a piece in blocks of ``_BLOCK`` rays held as
+structure-of-arrays rows of scratch arrays whose row stride is a compile-time constant. The
+float64 loops over a block (normalise and clip, :func:`_prepare_block`; the float32 packet
+fields; the hit facet's normal and the "far inside its triangle" test, :func:`_face_geometry`;
+the range on the facet's plane, normal and hit point, :func:`_hit_outputs`) are then plain
+loops over contiguous rows that LLVM vectorises (AVX2 / AVX-512 ``vdivpd``, ``vsqrtpd``) without
+run-time alias checks. Per ray and scalar stay only the gather of the hit triangle's float64
+vertices, the rare walk to the triangle the float64 ray crosses
+(:func:`sim.raycast._kernels._crossed_face`), and, per packet of ``width`` rays, the Embree call
+(``rtcIntersect{4,8,16}`` by raw function pointer of the libembree4 that embreex loaded,
+:func:`_call_c4`; no compiled extension of our own).
+
+The arithmetic is the one of :func:`sim.raycast._kernels.prepare_rays` and
+:func:`~sim.raycast._kernels.refine_hits`, operation for operation, in IEEE float64 without
+fast-math (vector and scalar division and square root are both correctly rounded), so the
+results are the same bits as the per-ray loops and do not depend on the thread count or the
+chunking: packets are always the same groups of ``width`` rays counted from the start of a
+piece, and pieces start at multiples of 16 rays.
+
+References
+----------
+.. [1] Intel Embree 4 API, ``rtcIntersect4/8/16`` and ``RTCRayHit16`` (ray packet layout),
+   https://github.com/RenderKit/embree/blob/master/doc/src/api/rtcIntersect16.md
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from llvmlite import ir
+from numba import njit, types
+from numba.extending import intrinsic
+
+from sim.raycast._kernels import _crossed_face
+
+__all__ = ["cast_packets", "intersect_packets", "packet_layout"]
+
+_INVALID_ID = 0xFFFFFFFF
+#: Bytes from the coherent to the incoherent ``RTCIntersectArguments`` in the query buffer.
+_QARGS_STRIDE = 64
+#: Smallest direction component of a ray traced in a coherent packet.
+_COHERENT_MIN_COMPONENT = 1e-6
+#: Largest finite float64.
+_FMAX = 1.7976931348623157e308
+
+#: Rays per block of :func:`cast_packets` (a multiple of 16, the widest packet): the stride of
+#: the scratch rows. 64 keeps the float64 rows (~20 kB) in the L1 cache across Embree calls.
+_BLOCK = 64
+# float64 rows of the block scratch: body-frame origin; origin in the mesh frame (later in the
+# refinement frame); unit direction; ray start (ts); limits; backend tfar; norm; facet vertices,
+# normal and its length; the backend's distance and barycentrics; the outputs.
+(_BX, _BY, _BZ, _OX, _OY, _OZ, _DX, _DY, _DZ, _TS, _TMIN, _TMAX, _TFAR, _BAD,
+ _V0X, _V0Y, _V0Z, _V1X, _V1Y, _V1Z, _V2X, _V2Y, _V2Z, _NX, _NY, _NZ, _NLEN, _TBACK, _U, _V, _WALK,
+ _RT, _RNX, _RNY, _RNZ, _RPX, _RPY, _RPZ, _KEEP) = range(39)
+_ROWS = 39
+_U_KEEP, _U_TBACK, _U_U, _U_V = (np.uint64(r * _BLOCK) for r in (_KEEP, _TBACK, _U, _V))
+# float32 rows: the packet's ray fields of the block
+# and the packet class of the ray: -1 inactive (tfar < 0), else its direction octant, plus 8 if
+# a direction component is below _COHERENT_MIN_COMPONENT in magnitude (see _fill_packet)
+_FOX, _FOY, _FOZ, _FDX, _FDY, _FDZ, _FTFAR, _FCODE = range(8)
+_FROWS = 8
+_U_FOX, _U_FOY, _U_FOZ, _U_FDX, _U_FDY, _U_FDZ, _U_FTFAR, _U_FCODE = (np.uint64(r * _BLOCK) for r in range(8))
+
+
+def packet_layout(width: int) -> dict[str, int]:
+    """Offsets (in 4-byte words) of the fields of Embree's ``RTCRayHit{4,8,16}``.
+
+    Parameters
+    ----------
+    width : {4, 8, 16}
+        Packet width.
+
+    Returns
+    -------
+    dict
+        Field name -> word offset, plus ``"words"``: words to allocate (the hit part has room
+        for ``instPrimID`` of Embree builds with instance arrays).
+    """
+    names = ("org_x", "org_y", "org_z", "tnear", "dir_x", "dir_y", "dir_z", "time", "tfar", "mask", "id", "flags",
+             "Ng_x", "Ng_y", "Ng_z", "u", "v", "primID", "geomID", "instID", "instPrimID")
+    out = {n: k * width for k, n in enumerate(names)}
+    out["words"] = (len(names) + 3) * width
+    return out
+
+
+@intrinsic
+def _call_c4(typingctx, fn, a, b, c, d):  # pragma: no cover - compiled
+    """Call the C function at address ``fn`` as ``void fn(void*, void*, void*, void*)``.
+
+    All five arguments are integers (addresses). The address is a run-time value, so the
+    calling loop stays cacheable (a ctypes function object would be baked in as a constant).
+    """
+    for t in (fn, a, b, c, d):
+        if not isinstance(t, types.Integer):
+            return None
+    sig = types.void(fn, a, b, c, d)
+
+    def codegen(context, builder, signature, args):
+        i8p = ir.IntType(8).as_pointer()
+        fnty = ir.FunctionType(ir.VoidType(), [i8p] * 4)
+        f = builder.inttoptr(args[0], fnty.as_pointer())
+        builder.call(f, [builder.inttoptr(x, i8p) for x in args[1:]])
+        return context.get_dummy_value()
+
+    return sig, codegen
+
+
+@njit(nogil=True, cache=True, error_model="numpy")
+def _fill_packet_common(rh_u, width, lay_mask, lay_id, lay_flags, lay_prim, lay_geom, lay_inst):  # pragma: no cover
+    for k in range(width):
+        rh_u[lay_mask + k] = _INVALID_ID
+        rh_u[lay_id + k] = 0
+        rh_u[lay_flags + k] = 0
+        rh_u[lay_prim + k] = _INVALID_ID
+        rh_u[lay_geom + k] = _INVALID_ID
+        rh_u[lay_inst + k] = _INVALID_ID
+
+
+@njit(nogil=True, cache=True, error_model="numpy")
+def _fill_packet(rh_f, rh_u, valid, width, m, org32, dir32, tfar):  # pragma: no cover - compiled
+    """Copy ``m <= width`` float32 rays into the SOA packet and set the lane mask.
+
+    Returns
+    -------
+    int
+        The number of active lanes (``tfar >= 0``), negated when the packet must be traced
+        as incoherent: its active rays span more than one direction octant or have a direction
+        component below ``_COHERENT_MIN_COMPONENT`` in magnitude. (Embree 4.4's coherent
+        packet traversal misses such rays: a ray with a 4e-19 direction component among rays
+        of the other sign went through a triangle's interior.)
+    """
+    w = width
+    active = 0
+    octant = -1
+    coherent = True
+    for k in range(w):
+        valid[k] = 0
+        if k >= m:
+            continue
+        for c in range(3):
+            rh_f[c * w + k] = org32[k, c]
+            rh_f[(4 + c) * w + k] = dir32[k, c]
+        rh_f[3 * w + k] = 0.0
+        rh_f[7 * w + k] = 0.0
+        rh_f[8 * w + k] = tfar[k]
+        rh_u[17 * w + k] = _INVALID_ID
+        rh_u[18 * w + k] = _INVALID_ID
+        if tfar[k] >= 0.0:
+            valid[k] = -1
+            active += 1
+            dx, dy, dz = dir32[k, 0], dir32[k, 1], dir32[k, 2]
+            oc = (dx < 0.0) + 2 * (dy < 0.0) + 4 * (dz < 0.0)
+            if octant < 0:
+                octant = oc
+            elif oc != octant:
+                coherent = False
+            if min(abs(dx), abs(dy), abs(dz)) < _COHERENT_MIN_COMPONENT:
+                coherent = False
+    return active if coherent else -active
+
+
+@njit(nogil=True, cache=True, error_model="numpy")
+def intersect_packets(fn, scene, qargs, width, org32, dir32, tfar32, rh_f, rh_u, valid, t_out, prim_out):  # pragma: no cover
+    """Embree packets over float32 rays alone (the backend call, no float64 work).
+
+    Parameters
+    ----------
+    fn, scene, qargs, width, rh_f, rh_u, valid
+        As :func:`cast_packets`.
+    org32, dir32 : (n, 3) float32
+        Local-frame ray origins [m] and unit directions.
+    tfar32 : (n,) float32
+        Ray lengths [m]; negative: inactive (a miss).
+    t_out : (n,) float32, out
+        Hit distance [m] (``tfar32`` on a miss).
+    prim_out : (n,) int32, out
+        Hit triangle, -1 on a miss.
+    """
+    n = org32.shape[0]
+    w = width
+    tfar, prim_off, geom_off = 8 * w, 17 * w, 18 * w
+    rh_addr, v_addr = rh_f.ctypes.data, valid.ctypes.data
+    _fill_packet_common(rh_u, w, 9 * w, 10 * w, 11 * w, prim_off, geom_off, 19 * w)
+    for i0 in range(0, n, w):
+        i1 = min(n, i0 + w)
+        active = _fill_packet(rh_f, rh_u, valid, w, i1 - i0, org32[i0:i1], dir32[i0:i1], tfar32[i0:i1])
+        if active:
+            _call_c4(fn, v_addr, scene, rh_addr, qargs if active > 0 else qargs + _QARGS_STRIDE)
+        for k in range(w):
+            i = i0 + k
+            if i >= n:
+                break
+            t_out[i] = rh_f[tfar + k]
+            prim_out[i] = np.int32(rh_u[prim_off + k]) if valid[k] != 0 and rh_u[geom_off + k] != _INVALID_ID else -1
+
+
+# ---------------------------------------------------------------------------- the fused cast
+# Block scratch: L (_ROWS * _BLOCK,) float64, F (_FROWS * _BLOCK,) float32, P (_BLOCK,) int64
+# (hit triangle), row r of ray k at r * _BLOCK + k.
+
+
+@njit(nogil=True, cache=True, error_model="numpy", inline="always")
+def _prepare_block(o, d, t_min, t_max, i0, m, origin, lo, hi, far_f32, L, F):  # pragma: no cover - compiled
+    """Normalise, clip and round rays ``i0 .. i0 + m - 1`` (as :func:`~sim.raycast._kernels.prepare_rays`).
+
+    ``o`` and ``d`` are the flat (3 n,) views of the origins and directions (indexed without
+    the wrap-around of negative indices). ``t_min`` and ``t_max`` have one element per ray of
+    the piece, or one for all. Returns the
+    number of rays with a non-finite origin or direction or a zero direction (the caller then
+    stops, nothing of the block cast).
+    """
+    B = _BLOCK
+    one_min, one_max = t_min.shape[0] == 1, t_max.shape[0] == 1
+    for k in range(m):  # in: a transpose to rows (few base pointers for the loop below)
+        i = np.uint64(i0 + k)
+        j = np.uint64(3) * i
+        L[_BX * B + k], L[_BY * B + k], L[_BZ * B + k] = o[j], o[j + np.uint64(1)], o[j + np.uint64(2)]
+        L[_DX * B + k], L[_DY * B + k], L[_DZ * B + k] = d[j], d[j + np.uint64(1)], d[j + np.uint64(2)]
+        L[_TMIN * B + k] = t_min[0] if one_min else t_min[i]
+        L[_TMAX * B + k] = t_max[0] if one_max else t_max[i]
+    ox0, oy0, oz0 = origin[0], origin[1], origin[2]
+    lox, loy, loz, hix, hiy, hiz = lo[0], lo[1], lo[2], hi[0], hi[1], hi[2]
+    bad = 0
+    for k in range(m):
+        bx, by, bz = L[_BX * B + k], L[_BY * B + k], L[_BZ * B + k]
+        dx, dy, dz = L[_DX * B + k], L[_DY * B + k], L[_DZ * B + k]
+        finite = ((abs(bx) <= _FMAX) & (abs(by) <= _FMAX) & (abs(bz) <= _FMAX)
+                  & (abs(dx) <= _FMAX) & (abs(dy) <= _FMAX) & (abs(dz) <= _FMAX))
+        norm = math.sqrt(dx * dx + dy * dy + dz * dz)
+        bad += np.int64((norm == 0.0) | (not finite))
+        dx, dy, dz = dx / norm, dy / norm, dz / norm
+        ox, oy, oz = bx - ox0, by - oy0, bz - oz0
+        # the slab test of prepare_rays, axis by axis
+        t_in, t_out = -math.inf, math.inf
+        inv = 1.0 / (dx if dx != 0.0 else 1e-300)
+        t1, t2 = (lox - ox) * inv, (hix - ox) * inv
+        t_in, t_out = max(t_in, min(t1, t2)), min(t_out, max(t1, t2))
+        inv = 1.0 / (dy if dy != 0.0 else 1e-300)
+        t1, t2 = (loy - oy) * inv, (hiy - oy) * inv
+        t_in, t_out = max(t_in, min(t1, t2)), min(t_out, max(t1, t2))
+        inv = 1.0 / (dz if dz != 0.0 else 1e-300)
+        t1, t2 = (loz - oz) * inv, (hiz - oz) * inv
+        t_in, t_out = max(t_in, min(t1, t2)), min(t_out, max(t1, t2))
+        start = max(L[_TMIN * B + k], t_in)
+        stop = min(L[_TMAX * B + k], t_out)
+        ok = start <= stop
+        L[_DX * B + k], L[_DY * B + k], L[_DZ * B + k] = dx, dy, dz
+        L[_TS * B + k] = start
+        L[_BAD * B + k] = 1.0 if (norm == 0.0) | (not finite) else 0.0
+        tfar = min((stop - start) * (1.0 + 1e-5) + 1e-2, far_f32) if ok else -1.0
+        F[_FOX * B + k] = np.float32(ox + start * dx if ok else ox)
+        F[_FOY * B + k] = np.float32(oy + start * dy if ok else oy)
+        F[_FOZ * B + k] = np.float32(oz + start * dz if ok else oz)
+        fx, fy, fz, ft = np.float32(dx), np.float32(dy), np.float32(dz), np.float32(tfar)
+        F[_FDX * B + k], F[_FDY * B + k], F[_FDZ * B + k], F[_FTFAR * B + k] = fx, fy, fz, ft
+        code = np.float32((fx < 0.0) + 2 * (fy < 0.0) + 4 * (fz < 0.0)
+                          + 8 * (min(abs(fx), abs(fy), abs(fz)) < _COHERENT_MIN_COMPONENT))
+        F[_FCODE * B + k] = code if ft >= 0.0 else np.float32(-1.0)
+    return bad
+
+
+@njit(nogil=True, cache=True, error_model="numpy", inline="always")
+def _fill_block_packet(F, k0, mm, w, rh_f, rh_u, valid):  # pragma: no cover - compiled
+    """Copy rays ``k0 .. k0 + mm - 1`` of the block into the packet and set its lane mask (as
+    :func:`_fill_packet`; ``tnear``, ``time``, ``mask``, ``id`` and ``flags`` are set once per piece).
+
+    Returns the number of active lanes, negated when the packet must be traced incoherently.
+    """
+    o_x, o_y, o_z = rh_f[0:w], rh_f[w:2 * w], rh_f[2 * w:3 * w]
+    d_x, d_y, d_z, t_far = rh_f[4 * w:5 * w], rh_f[5 * w:6 * w], rh_f[6 * w:7 * w], rh_f[8 * w:9 * w]
+    prim, geom = rh_u[17 * w:18 * w], rh_u[18 * w:19 * w]
+    for j in range(mm):
+        k = np.uint64(k0 + j)  # unsigned: no wrap-around of negative indices
+        o_x[j], o_y[j], o_z[j] = F[_U_FOX + k], F[_U_FOY + k], F[_U_FOZ + k]
+        d_x[j], d_y[j], d_z[j], t_far[j] = F[_U_FDX + k], F[_U_FDY + k], F[_U_FDZ + k], F[_U_FTFAR + k]
+    n_act = 0
+    lo_code, hi_code = np.float32(99.0), np.float32(-1.0)
+    for j in range(w):
+        code = F[_U_FCODE + np.uint64(k0 + j)] if j < mm else np.float32(-1.0)
+        act = code >= 0.0
+        valid[j] = -1 if act else 0
+        prim[j], geom[j] = _INVALID_ID, _INVALID_ID
+        n_act += np.int64(act)
+        lo_code = min(lo_code, code if act else np.float32(99.0))
+        hi_code = max(hi_code, code)
+    return n_act if lo_code == hi_code and hi_code < 8.0 else (0 if n_act == 0 else -n_act)
+
+
+@njit(nogil=True, cache=True, error_model="numpy", inline="always")
+def _face_geometry(L, m, extent_m):  # pragma: no cover - compiled
+    """Normal of each ray's gathered facet and whether the hit is clearly inside it (``refine_hits``)."""
+    B = _BLOCK
+    for k in range(m):
+        v0x, v0y, v0z = L[_V0X * B + k], L[_V0Y * B + k], L[_V0Z * B + k]
+        e1x, e1y, e1z = L[_V1X * B + k] - v0x, L[_V1Y * B + k] - v0y, L[_V1Z * B + k] - v0z
+        e2x, e2y, e2z = L[_V2X * B + k] - v0x, L[_V2Y * B + k] - v0y, L[_V2Z * B + k] - v0z
+        nx = e1y * e2z - e1z * e2y
+        ny = e1z * e2x - e1x * e2z
+        nz = e1x * e2y - e1y * e2x
+        nlen = math.sqrt(nx * nx + ny * ny + nz * nz)
+        # distance of the hit to edge j = weight_j x 2 area / |edge_j| >= margin
+        u, v = L[_U * B + k], L[_V * B + k]
+        w = min(1.0 - u - v, u, v)
+        fx, fy, fz = e2x - e1x, e2y - e1y, e2z - e1z
+        longest2 = max(e1x * e1x + e1y * e1y + e1z * e1z, e2x * e2x + e2y * e2y + e2z * e2z,
+                       fx * fx + fy * fy + fz * fz)
+        margin = 1e-6 * (extent_m + L[_TBACK * B + k]) + 1e-4
+        inside = (w > 0.0) & (w * nlen > margin * math.sqrt(longest2))
+        L[_WALK * B + k] = 0.0 if inside else 1.0
+        L[_NX * B + k], L[_NY * B + k], L[_NZ * B + k], L[_NLEN * B + k] = nx, ny, nz, nlen
+
+
+@njit(nogil=True, cache=True, error_model="numpy", inline="always")
+def _hit_outputs(L, m, rx, ry, rz, extent_m, backface_miss):  # pragma: no cover - compiled
+    """Range on the facet's plane, facet normal facing the ray and hit point (``refine_hits``)."""
+    B = _BLOCK
+    nan = math.nan
+    for k in range(m):
+        bx, by, bz = L[_BX * B + k], L[_BY * B + k], L[_BZ * B + k]
+        ox, oy, oz = bx - rx, by - ry, bz - rz
+        dx, dy, dz = L[_DX * B + k], L[_DY * B + k], L[_DZ * B + k]
+        nx, ny, nz, nlen = L[_NX * B + k], L[_NY * B + k], L[_NZ * B + k], L[_NLEN * B + k]
+        t_back = L[_TBACK * B + k]
+        denom = dx * nx + dy * ny + dz * nz
+        t_coarse = L[_TS * B + k] + t_back
+        # the float64 ray-plane intersection, unless the ray is (nearly) parallel to the facet
+        t_ref = ((L[_V0X * B + k] - ox) * nx + (L[_V0Y * B + k] - oy) * ny + (L[_V0Z * B + k] - oz) * nz) / denom
+        use = (abs(denom) > 1e-9 * nlen) & (abs(t_ref - t_coarse) <= 1e-5 * (t_back + extent_m) + 1e-2)
+        t_fin = t_ref if use else t_coarse
+        keep = ((L[_KEEP * B + k] != 0.0) & (L[_TMIN * B + k] <= t_fin) & (t_fin <= L[_TMAX * B + k])
+                & ((not backface_miss) | (denom < 0.0)))
+        s = (-1.0 if denom > 0.0 else 1.0) / nlen
+        L[_KEEP * B + k] = 1.0 if keep else 0.0
+        L[_RT * B + k] = t_fin if keep else nan
+        L[_RNX * B + k] = nx * s if keep else nan
+        L[_RNY * B + k] = ny * s if keep else nan
+        L[_RNZ * B + k] = nz * s if keep else nan
+        L[_RPX * B + k] = bx + t_fin * dx if keep else nan
+        L[_RPY * B + k] = by + t_fin * dy if keep else nan
+        L[_RPZ * B + k] = bz + t_fin * dz if keep else nan
+
+
+@njit(nogil=True, cache=True, error_model="numpy", inline="always")
+def _gather_faces(L, P, m, faces, verts):  # pragma: no cover - compiled
+    """The float64 vertices of each ray's hit triangle (triangle 0 for a miss) into the rows
+    (``faces``, ``verts``: flat (3 nf,) and (3 nv,) views)."""
+    B = _BLOCK
+    u1, u2, u3 = np.uint64(1), np.uint64(2), np.uint64(3)
+    for k in range(m):
+        p = P[k]
+        q = u3 * np.uint64(p if p >= 0 else 0)
+        a, b, c = u3 * np.uint64(faces[q]), u3 * np.uint64(faces[q + u1]), u3 * np.uint64(faces[q + u2])
+        L[_V0X * B + k], L[_V0Y * B + k], L[_V0Z * B + k] = verts[a], verts[a + u1], verts[a + u2]
+        L[_V1X * B + k], L[_V1Y * B + k], L[_V1Z * B + k] = verts[b], verts[b + u1], verts[b + u2]
+        L[_V2X * B + k], L[_V2Y * B + k], L[_V2Z * B + k] = verts[c], verts[c + u1], verts[c + u2]
+
+
+@njit(nogil=True, cache=True, error_model="numpy")
+def cast_packets(fn, scene, qargs, width, o, d, t_min, t_max, origin, lo, hi, far_f32, faces, verts, ref_origin,
+                 grid, face_slot, slot_face, extent_m, backface_miss, rh_f, rh_u, valid, range_out, prim_out,
+                 normal_out, point_out):  # pragma: no cover
+    """The whole float64 cast of one piece of rays, ``width`` rays per Embree packet call.
+
+    Parameters
+    ----------
+    fn : int
+        Address of ``rtcIntersect{width}`` (``void(const int*, RTCScene, RTCRayHit{width}*,
+        RTCIntersectArguments*)``).
+    scene, qargs : int
+        Addresses of the committed ``RTCScene`` and of two ``RTCIntersectArguments``
+        ``_QARGS_STRIDE`` bytes apart (coherent, incoherent).
+    width : {4, 8, 16}
+        Packet width.
+    o, d : (n, 3) float64
+        Ray origins in the body frame [m] and directions (any non-zero length); checked
+        here for finite values and non-zero directions.
+    t_min, t_max : (n,) or (1,) float64
+        Range limits [m], per ray or one for all.
+    origin, lo, hi, far_f32
+        As :func:`sim.raycast._kernels.prepare_rays`.
+    faces, verts, ref_origin, grid, face_slot, slot_face, extent_m, backface_miss
+        As :func:`sim.raycast._kernels.refine_hits`.
+    rh_f, rh_u : (packet_layout(width)["words"],) float32 and uint32 views of one buffer
+        aligned to 64 bytes: the ray packet.
+    valid : (width,) int32, aligned to 64 bytes
+        Packet lane mask (-1 active, 0 inactive).
+    range_out, prim_out, normal_out, point_out
+        As :func:`sim.raycast._kernels.refine_hits`, (n,) and (n, 3).
+
+    Returns
+    -------
+    int
+        Index of the first ray with a non-finite origin or direction or a zero direction
+        (nothing cast from its block on), or -1.
+    """
+    n = o.shape[0]
+    w = width
+    B = _BLOCK
+    walk = grid[4] != 0
+    rx, ry, rz = ref_origin[0], ref_origin[1], ref_origin[2]
+    rh_addr, v_addr = rh_f.ctypes.data, valid.ctypes.data
+    L = np.empty(_ROWS * B)
+    F = np.empty(_FROWS * B, np.float32)
+    P = np.empty(B, np.int64)
+    _fill_packet_common(rh_u, w, 9 * w, 10 * w, 11 * w, 17 * w, 18 * w, 19 * w)
+    for j in range(w):
+        rh_f[3 * w + j] = 0.0  # tnear
+        rh_f[7 * w + j] = 0.0  # time
+    t_back, u_hit, v_hit = rh_f[8 * w:9 * w], rh_f[15 * w:16 * w], rh_f[16 * w:17 * w]
+    prim_hit, geom_hit = rh_u[17 * w:18 * w], rh_u[18 * w:19 * w]
+    # flat views, indexed with unsigned integers (no wrap-around of negative indices)
+    o_flat, d_flat, faces_flat, verts_flat = o.reshape(-1), d.reshape(-1), faces.reshape(-1), verts.reshape(-1)
+    normal_flat, point_flat = normal_out.reshape(-1), point_out.reshape(-1)
+    for b0 in range(0, n, B):
+        m = min(n - b0, B)
+        if _prepare_block(o_flat, d_flat, t_min, t_max, b0, m, origin, lo, hi, far_f32, L, F):
+            for k in range(m):
+                if L[_BAD * B + k] != 0.0:
+                    return b0 + k
+        for k0 in range(0, m, w):  # packets: groups of w rays counted from the piece start
+            mm = min(m - k0, w)
+            active = _fill_block_packet(F, k0, mm, w, rh_f, rh_u, valid)
+            if active:
+                _call_c4(fn, v_addr, scene, rh_addr, qargs if active > 0 else qargs + _QARGS_STRIDE)
+            for j in range(mm):
+                k = np.uint64(k0 + j)  # unsigned: no wrap-around of negative indices
+                hit = (valid[j] != 0) & (geom_hit[j] != _INVALID_ID)
+                P[k] = np.int64(np.int32(prim_hit[j])) if hit else -1
+                L[_U_KEEP + k] = 1.0 if hit else 0.0
+                L[_U_TBACK + k] = np.float64(t_back[j])
+                L[_U_U + k], L[_U_V + k] = np.float64(u_hit[j]), np.float64(v_hit[j])
+        _gather_faces(L, P, m, faces_flat, verts_flat)
+        _face_geometry(L, m, extent_m)
+        if walk:  # to the triangle the float64 ray crosses, for hits near an edge (~2 %)
+            for k in range(m):
+                p = P[k]
+                if p < 0 or L[_WALK * B + k] == 0.0:
+                    continue
+                q = _crossed_face(p, L[_BX * B + k] - rx, L[_BY * B + k] - ry, L[_BZ * B + k] - rz,
+                                  L[_DX * B + k], L[_DY * B + k], L[_DZ * B + k], faces, verts, grid, face_slot,
+                                  slot_face)
+                if q == p:
+                    continue
+                P[k] = q
+                a, b, c = faces[q, 0], faces[q, 1], faces[q, 2]
+                v0x, v0y, v0z = verts[a, 0], verts[a, 1], verts[a, 2]
+                e1x, e1y, e1z = verts[b, 0] - v0x, verts[b, 1] - v0y, verts[b, 2] - v0z
+                e2x, e2y, e2z = verts[c, 0] - v0x, verts[c, 1] - v0y, verts[c, 2] - v0z
+                nx = e1y * e2z - e1z * e2y
+                ny = e1z * e2x - e1x * e2z
+                nz = e1x * e2y - e1y * e2x
+                L[_V0X * B + k], L[_V0Y * B + k], L[_V0Z * B + k] = v0x, v0y, v0z
+                L[_NX * B + k], L[_NY * B + k], L[_NZ * B + k] = nx, ny, nz
+                L[_NLEN * B + k] = math.sqrt(nx * nx + ny * ny + nz * nz)
+        _hit_outputs(L, m, rx, ry, rz, extent_m, backface_miss)
+        for k in range(m):
+            i = np.uint64(b0 + k)
+            j = np.uint64(3) * i
+            j1, j2 = j + np.uint64(1), j + np.uint64(2)
+            range_out[i] = L[_RT * B + k]
+            prim_out[i] = P[k] if L[_KEEP * B + k] != 0.0 else -1
+            normal_flat[j], normal_flat[j1], normal_flat[j2] = L[_RNX * B + k], L[_RNY * B + k], L[_RNZ * B + k]
+            point_flat[j], point_flat[j1], point_flat[j2] = L[_RPX * B + k], L[_RPY * B + k], L[_RPZ * B + k]
+    return -1

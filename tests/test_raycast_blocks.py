@@ -1,0 +1,155 @@
+"""The vectorised block loops of the Embree packet route (sim.raycast._packets.cast_packets): the
+same bits as the per-ray kernels (sim.raycast._kernels.prepare_rays / refine_hits) around the
+same Embree packets, whatever the thread count, piece size or batch length; non-finite and
+zero-direction rays named as before; scalar and per-ray range limits alike; and the block loops
+really compiled to packed (SIMD) float64 division and square root."""
+
+from __future__ import annotations
+
+import re
+
+import numpy as np
+import pytest
+from numba import njit
+
+from sim.raycast import EmbreeCaster, make_caster
+from sim.raycast.base import RayCaster
+
+from test_raycast_packets import FIELDS, _adversarial_rays, _dem_mesh, _terrain
+
+
+class _PerRayKernels(EmbreeCaster):
+    """The same Embree scene and packets (``_cast_f32``: rtcIntersect16/8/4 over the float32 rays
+    of a piece), with the float64 work done by the per-ray kernels of the base class."""
+
+    def _cast_piece(self, o, d, t_min, t_max, *, out):
+        return RayCaster._cast_piece(self, o, d, t_min, t_max, out=out)
+
+    def _load(self):
+        super()._load()
+        self._kernel_checks_rays = False
+
+
+def _same(a, b):
+    for name in FIELDS:
+        x, y = getattr(a, name), getattr(b, name)
+        assert np.array_equal(x, y, equal_nan=x.dtype.kind == "f"), name
+
+
+def _dem_rays(dem, n, seed):
+    """Slant rays from 4-6 km onto random DEM points, some with zero or tiny direction
+    components, some starting beyond the mesh box (inactive) and some pointing up (misses)."""
+    rng = np.random.default_rng(seed)
+    rows, cols = dem.shape
+    r, c = rng.uniform(2, rows - 3, n), rng.uniform(2, cols - 3, n)
+    z = dem.elevation_at_map(*dem.map_from_pixel(r, c))
+    target = dem.body_from_pixel(r, c, np.where(np.isfinite(z), z, 0.0))
+    up = target / np.linalg.norm(target, axis=1, keepdims=True)
+    o = target + rng.uniform(4000, 6000, (n, 1)) * (up + rng.normal(0, 0.2, (n, 3)))
+    d = target - o
+    sel = rng.choice(n, n // 10, replace=False)
+    d[sel, rng.integers(0, 3, sel.size)] = rng.choice([0.0, -0.0, 1e-19, -1e-19], sel.size)
+    d[rng.choice(n, n // 50, replace=False)] *= -1.0  # away from the terrain
+    d *= rng.choice([1e-3, 1.0, 7e4], (n, 1))  # any length
+    return o, d
+
+
+@pytest.mark.parametrize("refined", [True, False])
+def test_block_loops_equal_per_ray_kernels_bit_for_bit(refined):
+    dem, mesh = _dem_mesh()
+    kw = dict(backface_miss=True, refine=mesh.refinement() if refined else None, n_threads=2)
+    blocks = make_caster(mesh.vertices_local, mesh.faces, mesh.origin_body_m, **kw)
+    per_ray = _PerRayKernels(mesh.vertices_local, mesh.faces, mesh.origin_body_m, **kw)
+    assert blocks.packets and blocks._kernel_checks_rays and not per_ray._kernel_checks_rays
+    n = 30_011  # not a multiple of the block or packet width
+    o, d = _dem_rays(dem, n, seed=3)
+    rng = np.random.default_rng(4)
+    limits = [dict(max_range_m=20_000.0),
+              dict(max_range_m=rng.uniform(3_000, 9_000, n), min_range_m=rng.uniform(0, 5_000, n))]
+    for lim in limits:
+        ref = per_ray.cast(o, d, **lim)
+        assert 0.5 < ref.hit.mean() < 0.99
+        _same(blocks.cast(o, d, **lim), ref)
+    # and Embree's own edge cases of the packet tests: tiny components, mixed octants in a packet
+    v, f, origin, width = _terrain()
+    a = make_caster(v, f, origin, backface_miss=True)
+    b = _PerRayKernels(v, f, origin, backface_miss=True)
+    o2, d2 = _adversarial_rays(width, origin, n=20_000)
+    _same(a.cast(o2, d2, min_range_m=50.0), b.cast(o2, d2, min_range_m=50.0))
+
+
+def test_block_loops_do_not_depend_on_threads_or_pieces():
+    dem, mesh = _dem_mesh()
+    o, d = _dem_rays(dem, 50_000, seed=9)
+    ref = None
+    for n_threads, chunk in ((1, 1 << 15), (2, 1 << 15), (2, 4099), (2, 64), (1, 17)):
+        c = make_caster(mesh.vertices_local, mesh.faces, mesh.origin_body_m, backface_miss=True,
+                        refine=mesh.refinement(), n_threads=n_threads, chunk_rays=chunk)
+        h = c.cast(o, d, max_range_m=15_000.0)
+        if ref is None:
+            ref = h
+        else:
+            _same(h, ref)
+    for m in (1, 15, 16, 17, 63, 64, 65):  # short batches: partial packets and blocks
+        _same(c.cast(o[:m], d[:m], max_range_m=15_000.0),
+              make_caster(mesh.vertices_local, mesh.faces, mesh.origin_body_m, backface_miss=True,
+                          refine=mesh.refinement(), packets=False).cast(o[:m], d[:m], max_range_m=15_000.0))
+
+
+@pytest.mark.parametrize("packets", [True, False])
+def test_bad_rays_are_named(packets):
+    v, f, origin, width = _terrain(64)
+    c = make_caster(v, f, origin, packets=packets)
+    o, d = _adversarial_rays(width, origin, n=70_000)
+    zero = d.copy()
+    zero[40_000] = 0.0
+    with pytest.raises(ValueError, match="dirs_body must be non-zero vectors"):
+        c.cast(o, zero)
+    for bad in (np.nan, np.inf, -np.inf):
+        for arr in ("o", "d"):
+            oo, dd = o.copy(), zero.copy()  # a zero direction early, a non-finite value late
+            (oo if arr == "o" else dd)[65_000, 1] = bad
+            with pytest.raises(ValueError, match="must be finite"):
+                c.cast(oo, dd)
+    assert c.cast(o, d).hit.any()  # the caster still works
+
+
+def test_scalar_and_per_ray_limits_agree():
+    v, f, origin, width = _terrain(96)
+    o, d = _adversarial_rays(width, origin, n=20_000)
+    c = make_caster(v, f, origin, n_threads=2)
+    n = o.shape[0]
+    _same(c.cast(o, d, max_range_m=4200.0, min_range_m=100.0),
+          c.cast(o, d, max_range_m=np.full(n, 4200.0), min_range_m=np.full(n, 100.0)))
+    one = c.cast(o[:1], d[:1], max_range_m=np.array([4200.0]))
+    _same(one, c.cast(o[:1], d[:1], max_range_m=4200.0))
+
+
+def _asm(kernel) -> str:
+    """Machine code of an uncached copy of a block loop, compiled as cast_packets compiles it."""
+    from sim.raycast import _packets
+
+    fn = njit(nogil=True, error_model="numpy")(kernel.py_func)
+    L = np.zeros(_packets._ROWS * _packets._BLOCK)
+    F = np.zeros(_packets._FROWS * _packets._BLOCK, np.float32)
+    if kernel is _packets._prepare_block:
+        o = np.zeros((4, 3)).reshape(-1)
+        fn(o, o, np.zeros(1), np.ones(1), 0, 0, np.zeros(3), -np.ones(3), np.ones(3), 1e37, L, F)
+    elif kernel is _packets._face_geometry:
+        fn(L, 0, 1.0)
+    else:
+        fn(L, 0, 0.0, 0.0, 0.0, 1.0, False)
+    return fn.inspect_asm(fn.signatures[0])
+
+
+@pytest.mark.parametrize("name, ops", [("_prepare_block", ("divpd", "sqrtpd")), ("_face_geometry", ("sqrtpd",)),
+                                       ("_hit_outputs", ("divpd",))])
+def test_block_loops_are_vectorised(name, ops):
+    """The speed of the packet route rests on LLVM vectorising these loops (packed float64
+    division and square root, ``divpd`` / ``sqrtpd`` in SSE2, AVX or AVX-512 form); a branch or
+    an aliasing store added to them would silently make them scalar again."""
+    from sim.raycast import _packets
+
+    asm = _asm(getattr(_packets, name))
+    for op in ops:
+        assert re.search(rf"\bv?{op}\b", asm), f"{name} has no packed {op}"
