@@ -90,6 +90,14 @@ def test_block_loops_do_not_depend_on_threads_or_pieces():
             ref = h
         else:
             _same(h, ref)
+    from sim.raycast.base import DEFAULT_CHUNK_RAYS, PACKET_CHUNK_RAYS
+
+    default = make_caster(mesh.vertices_local, mesh.faces, mesh.origin_body_m, backface_miss=True,
+                          refine=mesh.refinement(), n_threads=2)
+    assert default.chunk_rays == PACKET_CHUNK_RAYS  # the packet route's own default piece size
+    assert make_caster(mesh.vertices_local, mesh.faces, mesh.origin_body_m, packets=False).chunk_rays == \
+        DEFAULT_CHUNK_RAYS
+    _same(default.cast(o, d, max_range_m=15_000.0), ref)
     for m in (1, 15, 16, 17, 63, 64, 65):  # short batches: partial packets and blocks
         _same(c.cast(o[:m], d[:m], max_range_m=15_000.0),
               make_caster(mesh.vertices_local, mesh.faces, mesh.origin_body_m, backface_miss=True,

@@ -23,6 +23,12 @@ BACKENDS = ("embree", "open3d")
 #: refinement ~1.6x faster than 1 M-ray pieces; large enough to amortise the calls.
 DEFAULT_CHUNK_RAYS = 1 << 15
 
+#: Rays per piece of the Embree packet route (:mod:`sim.raycast._packets`), whose block loops
+#: need no per-piece temporaries: fewer, larger pieces cost ~5 % less CPU per ray with two
+#: threads (thread hand-overs, per-call set-up), and 8 pieces of a 1 M-ray batch still balance
+#: two threads.
+PACKET_CHUNK_RAYS = 1 << 17
+
 #: Below this many rays per thread, threads cost more than they save.
 MIN_RAYS_PER_THREAD = 8192
 
@@ -254,7 +260,10 @@ class RayCaster(abc.ABC):
     n_threads : int, optional
         Threads used for casting (default ``os.cpu_count()``).
     chunk_rays : int, optional
-        Rays per backend call, bounding the temporary memory of large batches.
+        Most rays per piece of a batch (per backend call and thread task), bounding the
+        temporary memory of large batches (default :data:`DEFAULT_CHUNK_RAYS`; Embree packets,
+        which need no per-piece temporaries, :data:`PACKET_CHUNK_RAYS`). A speed setting only:
+        the results do not depend on it.
     backface_miss : bool, optional
         A first hit on a triangle's back side is a miss (default False).
     refine : GridRefinement, optional
@@ -285,7 +294,7 @@ class RayCaster(abc.ABC):
         origin_body_m,
         *,
         n_threads: int | None = None,
-        chunk_rays: int = DEFAULT_CHUNK_RAYS,
+        chunk_rays: int | None = None,
         backface_miss: bool = False,
         refine: GridRefinement | None = None,
     ):
@@ -307,10 +316,9 @@ class RayCaster(abc.ABC):
             n_threads = os.cpu_count() or 1
         if int(n_threads) != n_threads or n_threads < 1:
             raise ValueError(f"n_threads must be a positive integer, got {n_threads!r}")
-        if int(chunk_rays) != chunk_rays or chunk_rays < 1:
+        if chunk_rays is not None and (int(chunk_rays) != chunk_rays or chunk_rays < 1):
             raise ValueError(f"chunk_rays must be a positive integer, got {chunk_rays!r}")
         self.n_threads = int(n_threads)
-        self.chunk_rays = int(chunk_rays)
         v64 = self.vertices_local.astype(np.float64)
         lo, hi = v64.min(axis=0), v64.max(axis=0)
         # Pad so that a ray started on the box surface is clearly in front of every facet.
@@ -319,6 +327,8 @@ class RayCaster(abc.ABC):
         self._extent_m = float(np.linalg.norm(self._hi - self._lo))
         t0 = time.perf_counter()
         self._load()
+        self.chunk_rays = int(chunk_rays) if chunk_rays is not None else (
+            PACKET_CHUNK_RAYS if self._kernel_checks_rays else DEFAULT_CHUNK_RAYS)
         t1 = time.perf_counter()
         self._commit()
         self.copy_time_s = t1 - t0
