@@ -48,8 +48,9 @@ _COHERENT_MIN_COMPONENT = 1e-6
 _FMAX = 1.7976931348623157e308
 
 #: Rays per block of :func:`cast_packets` (a multiple of 16, the widest packet): the stride of
-#: the scratch rows. 64 keeps the float64 rows (~20 kB) in the L1 cache across Embree calls.
-_BLOCK = 64
+#: the scratch rows. 48 keeps the float64 rows (15 kB) in the L1 cache across Embree calls and
+#: measured ~2 % faster than 64 (row stride 384 B: fewer 4 kB-aliased loads and stores).
+_BLOCK = 48
 # float64 rows of the block scratch: body-frame origin; origin in the mesh frame (later in the
 # refinement frame); unit direction; ray start (ts); limits; backend tfar; norm; facet vertices,
 # normal and its length; the backend's distance and barycentrics; the outputs.
@@ -203,7 +204,7 @@ def intersect_packets(fn, scene, qargs, width, org32, dir32, tfar32, rh_f, rh_u,
 # (hit triangle), row r of ray k at r * _BLOCK + k.
 
 
-@njit(nogil=True, cache=True, error_model="numpy", inline="always")
+@njit(nogil=True, cache=True, error_model="numpy")
 def _prepare_block(o, d, t_min, t_max, i0, m, origin, lo, hi, far_f32, L, F):  # pragma: no cover - compiled
     """Normalise, clip and round rays ``i0 .. i0 + m - 1`` (as :func:`~sim.raycast._kernels.prepare_rays`).
 
@@ -263,34 +264,40 @@ def _prepare_block(o, d, t_min, t_max, i0, m, origin, lo, hi, far_f32, L, F):  #
     return bad
 
 
-@njit(nogil=True, cache=True, error_model="numpy", inline="always")
+@njit(nogil=True, cache=True, error_model="numpy")
 def _fill_block_packet(F, k0, mm, w, rh_f, rh_u, valid):  # pragma: no cover - compiled
     """Copy rays ``k0 .. k0 + mm - 1`` of the block into the packet and set its lane mask (as
     :func:`_fill_packet`; ``tnear``, ``time``, ``mask``, ``id`` and ``flags`` are set once per piece).
 
     Returns the number of active lanes, negated when the packet must be traced incoherently.
     """
-    o_x, o_y, o_z = rh_f[0:w], rh_f[w:2 * w], rh_f[2 * w:3 * w]
-    d_x, d_y, d_z, t_far = rh_f[4 * w:5 * w], rh_f[5 * w:6 * w], rh_f[6 * w:7 * w], rh_f[8 * w:9 * w]
-    prim, geom = rh_u[17 * w:18 * w], rh_u[18 * w:19 * w]
+    # word offsets of the packet's fields (unsigned: no wrap-around of negative indices, and no
+    # array views, whose reference counting would cost atomic operations per packet)
+    uw = np.uint64(w)
+    ox_, oy_, oz_ = np.uint64(0), uw, np.uint64(2) * uw
+    dx_, dy_, dz_, tf_ = np.uint64(4) * uw, np.uint64(5) * uw, np.uint64(6) * uw, np.uint64(8) * uw
+    pr_, ge_ = np.uint64(17) * uw, np.uint64(18) * uw
     for j in range(mm):
-        k = np.uint64(k0 + j)  # unsigned: no wrap-around of negative indices
-        o_x[j], o_y[j], o_z[j] = F[_U_FOX + k], F[_U_FOY + k], F[_U_FOZ + k]
-        d_x[j], d_y[j], d_z[j], t_far[j] = F[_U_FDX + k], F[_U_FDY + k], F[_U_FDZ + k], F[_U_FTFAR + k]
+        k = np.uint64(k0 + j)
+        ju = np.uint64(j)
+        rh_f[ox_ + ju], rh_f[oy_ + ju], rh_f[oz_ + ju] = F[_U_FOX + k], F[_U_FOY + k], F[_U_FOZ + k]
+        rh_f[dx_ + ju], rh_f[dy_ + ju], rh_f[dz_ + ju] = F[_U_FDX + k], F[_U_FDY + k], F[_U_FDZ + k]
+        rh_f[tf_ + ju] = F[_U_FTFAR + k]
     n_act = 0
     lo_code, hi_code = np.float32(99.0), np.float32(-1.0)
     for j in range(w):
+        ju = np.uint64(j)
         code = F[_U_FCODE + np.uint64(k0 + j)] if j < mm else np.float32(-1.0)
         act = code >= 0.0
         valid[j] = -1 if act else 0
-        prim[j], geom[j] = _INVALID_ID, _INVALID_ID
+        rh_u[pr_ + ju], rh_u[ge_ + ju] = _INVALID_ID, _INVALID_ID
         n_act += np.int64(act)
         lo_code = min(lo_code, code if act else np.float32(99.0))
         hi_code = max(hi_code, code)
     return n_act if lo_code == hi_code and hi_code < 8.0 else (0 if n_act == 0 else -n_act)
 
 
-@njit(nogil=True, cache=True, error_model="numpy", inline="always")
+@njit(nogil=True, cache=True, error_model="numpy")
 def _face_geometry(L, m, extent_m):  # pragma: no cover - compiled
     """Normal of each ray's gathered facet and whether the hit is clearly inside it (``refine_hits``)."""
     B = _BLOCK
@@ -314,7 +321,7 @@ def _face_geometry(L, m, extent_m):  # pragma: no cover - compiled
         L[_NX * B + k], L[_NY * B + k], L[_NZ * B + k], L[_NLEN * B + k] = nx, ny, nz, nlen
 
 
-@njit(nogil=True, cache=True, error_model="numpy", inline="always")
+@njit(nogil=True, cache=True, error_model="numpy")
 def _hit_outputs(L, m, rx, ry, rz, extent_m, backface_miss):  # pragma: no cover - compiled
     """Range on the facet's plane, facet normal facing the ray and hit point (``refine_hits``)."""
     B = _BLOCK
@@ -344,7 +351,7 @@ def _hit_outputs(L, m, rx, ry, rz, extent_m, backface_miss):  # pragma: no cover
         L[_RPZ * B + k] = bz + t_fin * dz if keep else nan
 
 
-@njit(nogil=True, cache=True, error_model="numpy", inline="always")
+@njit(nogil=True, cache=True, error_model="numpy")
 def _gather_faces(L, P, m, faces, verts):  # pragma: no cover - compiled
     """The float64 vertices of each ray's hit triangle (triangle 0 for a miss) into the rows
     (``faces``, ``verts``: flat (3 nf,) and (3 nv,) views)."""
