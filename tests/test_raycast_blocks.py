@@ -161,3 +161,62 @@ def test_block_loops_are_vectorised(name, ops):
     asm = _asm(getattr(_packets, name))
     for op in ops:
         assert re.search(rf"\bv?{op}\b", asm), f"{name} has no packed {op}"
+
+
+def test_large_results_are_never_overwritten_and_their_memory_is_reused():
+    """Casts of >= POOLED_MIN_RAYS rays take their outputs from a few reused blocks: a block is
+    reused only when no array of its earlier result (or a view of one) is still held."""
+    from sim.raycast.base import POOLED_MIN_RAYS
+
+    v, f, origin, width = _terrain(96)
+    n = POOLED_MIN_RAYS + 5
+    o, d = _adversarial_rays(width, origin, n=n)
+    o2 = o + np.array([0.0, 0.0, 500.0])  # other rays: other ranges
+    c = make_caster(v, f, origin, n_threads=2)
+    a = c.cast(o, d)
+    want = {name: getattr(a, name).copy() for name in FIELDS}
+    b = c.cast(o2, d)  # a is held: b must get other memory
+    assert not np.shares_memory(a.range_m, b.range_m)
+    _same(a, type(a)(**want))
+    kept = a.normal_body[::7]  # only a view of one array of a is held
+    mem = memoryview(a.prim_id)
+    addr_b = b.range_m.__array_interface__["data"][0]
+    del a, b
+    e = c.cast(o2, d)
+    assert e.range_m.__array_interface__["data"][0] == addr_b  # b's block, now free, is reused
+    np.testing.assert_array_equal(kept, want["normal_body"][::7])
+    np.testing.assert_array_equal(np.asarray(mem), want["prim_id"])
+    assert not np.shares_memory(kept, e.normal_body)
+    for _ in range(3):  # the block behind `kept` and `mem` stays out of use
+        h = c.cast(o2, d)
+        assert not np.shares_memory(kept, h.normal_body) and not np.shares_memory(np.asarray(mem), h.prim_id)
+    np.testing.assert_array_equal(kept, want["normal_body"][::7])
+    np.testing.assert_array_equal(np.asarray(mem), want["prim_id"])
+    small = c.cast(o[:100], d[:100])  # small casts: plain new arrays
+    assert small.range_m.base is None
+
+
+def test_concurrent_large_casts_get_their_own_outputs():
+    import threading
+
+    from sim.raycast.base import POOLED_MIN_RAYS
+
+    v, f, origin, width = _terrain(96)
+    n = POOLED_MIN_RAYS + 100
+    o, d = _adversarial_rays(width, origin, n=n)
+    c = make_caster(v, f, origin, n_threads=2)
+    shifts = [np.array([0.0, 0.0, 100.0 * j]) for j in range(5)]
+    ref = [c.cast(o + s, d) for s in shifts]
+    out = [None] * len(shifts)
+
+    def work(j):
+        for _ in range(3):
+            out[j] = c.cast(o + shifts[j], d)
+
+    ts = [threading.Thread(target=work, args=(j,)) for j in range(len(shifts))]
+    for t in ts:
+        t.start()
+    for t in ts:
+        t.join(120)
+    for h, r in zip(out, ref):
+        _same(h, r)

@@ -369,7 +369,7 @@ def _gather_faces(L, P, m, faces, verts):  # pragma: no cover - compiled
 @njit(nogil=True, cache=True, error_model="numpy")
 def cast_packets(fn, scene, qargs, width, o, d, t_min, t_max, origin, lo, hi, far_f32, faces, verts, ref_origin,
                  grid, face_slot, slot_face, extent_m, backface_miss, rh_f, rh_u, valid, range_out, prim_out,
-                 normal_out, point_out):  # pragma: no cover
+                 normal_out, point_out, hit_out):  # pragma: no cover
     """The whole float64 cast of one piece of rays, ``width`` rays per Embree packet call.
 
     Parameters
@@ -397,6 +397,8 @@ def cast_packets(fn, scene, qargs, width, o, d, t_min, t_max, origin, lo, hi, fa
         Packet lane mask (-1 active, 0 inactive).
     range_out, prim_out, normal_out, point_out
         As :func:`sim.raycast._kernels.refine_hits`, (n,) and (n, 3).
+    hit_out : (n,) bool, out
+        Whether the ray hit (``prim_out >= 0``).
 
     Returns
     -------
@@ -468,8 +470,10 @@ def cast_packets(fn, scene, qargs, width, o, d, t_min, t_max, origin, lo, hi, fa
             i = np.uint64(b0 + k)
             j = np.uint64(3) * i
             j1, j2 = j + np.uint64(1), j + np.uint64(2)
+            keep = L[_KEEP * B + k] != 0.0
             range_out[i] = L[_RT * B + k]
-            prim_out[i] = P[k] if L[_KEEP * B + k] != 0.0 else -1
+            prim_out[i] = P[k] if keep else -1
+            hit_out[i] = keep
             normal_flat[j], normal_flat[j1], normal_flat[j2] = L[_RNX * B + k], L[_RNY * B + k], L[_RNZ * B + k]
             point_flat[j], point_flat[j1], point_flat[j2] = L[_RPX * B + k], L[_RPY * B + k], L[_RPZ * B + k]
     return -1

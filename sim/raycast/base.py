@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import abc
 import os
+import sys
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -214,6 +215,64 @@ def _per_ray(value, n: int, name: str, compact: bool = False) -> np.ndarray:
     return np.ascontiguousarray(a)
 
 
+#: Batches of at least this many rays take their outputs from :data:`_OUTPUTS`.
+POOLED_MIN_RAYS = 1 << 16
+#: Bytes of output per ray: range, triangle, normal, point, hit flag.
+_OUTPUT_BYTES_PER_RAY = 8 + 8 + 24 + 24 + 1
+
+
+class _OutputBlocks:
+    """A few memory blocks for the outputs of large casts, reused once every array of an earlier
+    result has been dropped.
+
+    A 1 M-ray cast returns 65 MB of arrays. The C allocator hands memory of that size back to
+    the operating system when it is freed (it trims the top of the heap), so the next large
+    cast gets fresh pages, and touching them costs page faults and the kernel's zeroing: in
+    ``benchmarks/run_all.py`` 5-10 ns per ray, a tenth of the cast. A block here is handed out
+    again only when nothing but the pool refers to it: every array of a result is a view of its
+    block and keeps it alive, so a reference count above the pool's own means that some array
+    of the result is still in use. At most ``max_blocks`` blocks are kept; when all are in use,
+    a cast gets ordinary new arrays.
+    """
+
+    def __init__(self, max_blocks: int = 3):
+        self.max_blocks = int(max_blocks)
+        self._blocks: list[np.ndarray] = []
+        self._lock = threading.Lock()
+
+    def _free(self) -> list[np.ndarray]:
+        # references to a free block: the pool's list, the loop variable, getrefcount's argument
+        return [b for b in self._blocks if sys.getrefcount(b) == 3]
+
+    def take(self, n: int) -> tuple[np.ndarray, ...]:
+        """Uninitialised ``(range_m (n,) float64, prim_id (n,) int64, normal (n, 3) float64,
+        point (n, 3) float64, hit (n,) bool)`` arrays, views of one block."""
+        need = n * _OUTPUT_BYTES_PER_RAY
+        with self._lock:
+            free = self._free()
+            fit = [b for b in free if b.nbytes >= need]
+            if fit:
+                block = min(fit, key=lambda b: b.nbytes)
+            else:
+                block = np.empty(need, np.uint8)
+                if len(self._blocks) >= self.max_blocks and free:
+                    drop = min(free, key=lambda b: b.nbytes)  # by identity (== compares arrays)
+                    self._blocks = [b for b in self._blocks if b is not drop]
+                    del drop
+                if len(self._blocks) < self.max_blocks:
+                    self._blocks.append(block)
+            del free, fit
+            # the views are made under the lock: from here on they hold the block
+            a, b, c, e = 8 * n, 16 * n, 40 * n, 64 * n
+            return (block[:a].view(np.float64), block[a:b].view(np.int64), block[b:c].view(np.float64).reshape(n, 3),
+                    block[c:e].view(np.float64).reshape(n, 3), block[e:need].view(np.bool_))
+
+
+#: The process's output blocks (a forked child starts with the parent's, which is harmless:
+#: a child's copies of the parent's arrays are its own memory).
+_OUTPUTS = _OutputBlocks()
+
+
 class _BadRay(ValueError):
     """A compiled loop met a non-finite or zero-direction ray (:meth:`RayCaster.cast` re-checks
     the batch to name the problem)."""
@@ -404,13 +463,16 @@ class RayCaster(abc.ABC):
                                         min_range_m=min_range_m, finite=not own_checks, compact_limits=own_checks)
         n = o.shape[0]
         # every element is written by the chunk kernels (NaN / -1 on a miss)
-        range_m, prim_id = np.empty(n), np.empty(n, dtype=np.int64)
-        normal, point = np.empty((n, 3)), np.empty((n, 3))
+        if n >= POOLED_MIN_RAYS:
+            range_m, prim_id, normal, point, hit = _OUTPUTS.take(n)
+        else:
+            range_m, prim_id = np.empty(n), np.empty(n, dtype=np.int64)
+            normal, point, hit = np.empty((n, 3)), np.empty((n, 3)), np.empty(n, dtype=bool)
 
         def run(s: slice) -> None:
             self._cast_piece(o[s], d[s], t_min if t_min.shape[0] != n else t_min[s],
                              t_max if t_max.shape[0] != n else t_max[s],
-                             out=(range_m[s], prim_id[s], normal[s], point[s]))
+                             out=(range_m[s], prim_id[s], normal[s], point[s], hit[s]))
 
         k = self.n_threads if self._python_threads else 1
         k = int(min(k, max(1, n // MIN_RAYS_PER_THREAD)))
@@ -428,18 +490,17 @@ class RayCaster(abc.ABC):
         except _BadRay:
             check_rays(o, d, max_range_m=max_range_m, min_range_m=min_range_m)  # names a non-finite value
             raise ValueError("dirs_body must be non-zero vectors") from None
-        return RayHits(hit=prim_id >= 0, range_m=range_m, point_body_m=point,
-                       normal_body=normal, prim_id=prim_id)
+        return RayHits(hit=hit, range_m=range_m, point_body_m=point, normal_body=normal, prim_id=prim_id)
 
     def _cast_piece(self, o, d, t_min, t_max, *, out) -> None:
-        """Cast one piece of rays and write (range, prim, normal, point) into ``out``.
+        """Cast one piece of rays and write (range, prim, normal, point, hit) into ``out``.
 
         The default: the float64 preparation, one :meth:`_cast_f32` call, the float64
         refinement. Backends with a fused route override this.
         """
         from sim.raycast._kernels import prepare_rays, refine_hits
 
-        range_out, prim_out, normal_out, point_out = out
+        range_out, prim_out, normal_out, point_out, hit_out = out
         m = o.shape[0]
         o_l, dn = np.empty((m, 3)), np.empty((m, 3))
         ts = np.empty(m)
@@ -451,3 +512,4 @@ class RayCaster(abc.ABC):
         t32, prim = self._cast_f32(org32, dir32, tfar)
         refine_hits(o, dn, ts, t32, prim, _NO_UV, self.faces, *self._refine, t_min, t_max,
                     self._extent_m, self.backface_miss, range_out, prim_out, normal_out, point_out)
+        np.greater_equal(prim_out, 0, out=hit_out)

@@ -190,7 +190,7 @@ def warm_up_packets() -> None:
     cast_packets(0, 0, 0, 8, e3, e3, e1, e1, np.zeros(3), *box, FAR_F32, np.zeros((1, 3), np.int32),
                  np.zeros((3, 3)), np.zeros(3), np.zeros(5, np.int64), np.zeros(0, np.int32), np.zeros(0, np.int32),
                  1.0, False, *_packet_scratch(8), e1, np.empty(0, np.int64), e3,
-                 np.empty((0, 3)))
+                 np.empty((0, 3)), np.empty(0, np.bool_))
 
 
 class EmbreeCaster(RayCaster):
