@@ -26,7 +26,10 @@ in interleaved rounds and each figure is the median over the rounds; every figur
 rays per wall second and in rays per CPU-second (other jobs on the machine cancel out of the
 second); the load average is printed per round; a run whose native 2-thread case is not at
 least 1.5x its 1-thread case is flagged (it did not get two cores); every repeat starts every
-ray from its own ``tfar`` (embreex overwrites the array it is given).
+ray from its own ``tfar`` (embreex overwrites the array it is given). Each of our variants runs
+twice before the rounds (kernels loaded, output memory blocks settled) and its result is
+dropped before the next one runs, as in a caller's loop; the hits compared with native are
+cast after the rounds.
 """
 
 from __future__ import annotations
@@ -39,7 +42,6 @@ import subprocess
 import sys
 import tempfile
 import time
-from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -175,7 +177,7 @@ def bench_casting(exe, size, n_rays, threads, rounds, work: Path, *, others: boo
     CPU-second (CPU time of the process doing the work, all its threads), so that other jobs
     on a shared machine cancel out of the second.
     """
-    from sim.raycast import EmbreeCaster, Open3dCaster
+    from sim.raycast import EmbreeCaster
     from sim.terrain.mesh import mesh_dem
 
     k = threads
@@ -206,8 +208,9 @@ def bench_casting(exe, size, n_rays, threads, rounds, work: Path, *, others: boo
         f"ours: RayCaster.cast (float64 + refine), {k} threads": (lambda: _cast_k(c, o, d, max_r, k), n_rays),
         f"ours: RayCaster.cast, embreex one-ray route, {k} threads": (lambda: _cast_k(single, o, d, max_r, k), n_rays),
     }
-    for fn, _ in ours.values():  # compile / load kernels, build nothing inside the rounds
-        fn()
+    for _ in range(2):  # compile / load kernels, settle the output blocks; build nothing in the rounds
+        for fn, _ in ours.values():
+            fn()
     samples, n_of, loads = {}, {}, []
     for rnd in range(rounds):
         loads.append(os.getloadavg()[0])
@@ -223,10 +226,12 @@ def bench_casting(exe, size, n_rays, threads, rounds, work: Path, *, others: boo
             wall, cpu, out = _timed(fn)
             samples.setdefault(name, []).append((wall, cpu))
             n_of[name] = n
-            if rnd == 0 and "cast (float64" in name and "1 thread" not in name:
-                hits = out
+            del out  # as a caller that uses each result before the next cast
     res["load_per_round"] = loads
     res["rates"] = _median_rates(samples, n_of)
+    # the result checked below is made after the rounds, so that holding it does not change
+    # the memory the rounds' casts get
+    hits = _cast_k(c, o, d, max_r, k)
     _, prim = c._cast_f32(org, dirs, tfar.copy())
     native_prim = np.fromfile(work / "prim.bin", dtype=np.uint32).astype(np.int64)
     native_prim[native_prim == 0xFFFFFFFF] = -1
