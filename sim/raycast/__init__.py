@@ -39,10 +39,14 @@ Threads: a batch is split into contiguous pieces of at most ``chunk_rays`` rays 
 count) and cast on a persistent thread pool of ``n_threads`` workers (one pool per thread
 count and process, made on first use), so that a cast costs no thread start-up.
 
-Notes on speed (2-core AVX2 machine; ``benchmarks/run_all.py`` measures all of this against a
-native Embree program): packets trace lidar-ordered rays ~2x faster than single rays, and
-the float64 work around them costs ~20-30 % of the packet call. Shuffled rays are 2-7x
-slower than lidar-ordered (coherent) ones, so keep batches in acquisition order.
+Notes on speed (2-core AVX-512 machine; ``benchmarks/run_all.py`` measures all of this against a
+native Embree program): packets trace lidar-ordered rays ~3.5x faster than single rays; the
+float64 work around them (vectorised block loops, :mod:`sim.raycast._packets`) costs ~30 ns per
+ray against Embree's ~45 ns, so a cast runs at ~0.6-0.66 of the native packet rate per
+CPU-second. Large casts (>= ``sim.raycast.base.POOLED_MIN_RAYS`` rays) take their output arrays from a few
+reused memory blocks (a block is reused only when no array of its earlier result is held), so
+that repeated large casts do not fault in fresh pages. Shuffled rays are 2-7x slower than
+lidar-ordered (coherent) ones, so keep batches in acquisition order.
 embreex's ``TriangleMesh`` copies vertices and indices element by element (~0.5 us per
 vertex, ~0.8 us per triangle: 17 s for 8.4 M triangles); :class:`EmbreeCaster` instead fills
 the same Embree buffers with one numpy copy through the C API (``_fast_attach``; ~0.1 s for

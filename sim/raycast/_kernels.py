@@ -13,7 +13,8 @@ The arithmetic is the one :mod:`sim.raycast` documents, in IEEE float64 without 
 the results do not depend on the thread count or the chunking.
 
 Doing the same with numpy takes ~25 array passes over each chunk and cost as much as the
-ray tracing itself; the fused loops cost ~15 ns per ray each.
+ray tracing itself; these per-ray loops cost ~15 ns per ray each (the vectorised block loops of
+the packet route about half of that).
 """
 
 from __future__ import annotations

@@ -23,7 +23,7 @@ from llvmlite import ir
 from numba import njit, types
 from numba.extending import intrinsic
 
-__all__ = ["gaussian_sums", "noisy_waveform", "window_sums", "photon_events",
+__all__ = ["gaussian_sums", "noisy_waveform", "window_sums", "crossing_indices", "masked_argmax", "photon_events",
            "expected_coincidences", "warm_up", "NDTRI_ADDRESS"]
 
 
@@ -618,6 +618,66 @@ def expected_coincidences(centre, weight, total, t_lo, t_hi, k, sigma, tau, out)
 _WARM_UP: threading.Thread | None = None
 
 
+
+@njit(nogil=True, cache=True)
+def crossing_indices(x, v_eff, region, lo, hi, kf, kl):  # pragma: no cover - compiled
+    """Sample indices of :func:`sim.sensor.discriminators.crossings` per row, in one pass.
+
+    Parameters
+    ----------
+    x : (n, m) float64
+        Waveforms.
+    v_eff : (n,) float64
+        Threshold of each row.
+    region : (n, m) bool
+        Samples that may cross.
+    lo, hi : (n,) int64
+        First and last sample of each row's echo region.
+    kf, kl : (n,) int64, out
+        First up-crossing: the first sample of ``region`` at or above ``v_eff`` whose
+        predecessor is below it (or that is ``lo``), 0 if none; last down-crossing: the last
+        such sample whose successor is below it (or that is ``hi``), ``m - 1`` if none (the
+        values ``np.argmax`` gives the numpy definition).
+
+    Returns
+    -------
+    (n,) bool
+        Whether a row has an up-crossing.
+    """
+    n, m = x.shape
+    fired = np.zeros(n, np.bool_)
+    for i in range(n):
+        v = v_eff[i]
+        kf[i], kl[i] = 0, m - 1
+        for j in range(m):
+            if region[i, j] and x[i, j] >= v and (j == 0 or not x[i, j - 1] >= v or j == lo[i]):
+                kf[i] = j
+                fired[i] = True
+                break
+        for j in range(m - 1, -1, -1):
+            if region[i, j] and x[i, j] >= v and (j == m - 1 or not x[i, j + 1] >= v or j == hi[i]):
+                kl[i] = j
+                break
+    return fired
+
+
+@njit(nogil=True, cache=True)
+def masked_argmax(x, region, out):  # pragma: no cover - compiled
+    """``np.argmax(np.where(region, x, -np.inf), axis=1)`` into ``out`` (n,), in one pass: the
+    first largest sample of ``region`` (the first NaN if any; 0 for an empty region)."""
+    n, m = x.shape
+    for i in range(n):
+        best, k = -np.inf, 0
+        for j in range(m):
+            y = x[i, j] if region[i, j] else -np.inf
+            if y != y:  # NaN: numpy's argmax takes the first one
+                k = j
+                break
+            if y > best:
+                best, k = y, j
+        out[i] = k
+
+
 def warm_up() -> threading.Thread:
     """Compile (a machine's first run) or load the kernels in a background thread.
 
@@ -642,3 +702,5 @@ def _load_kernels() -> None:
     gaussian_sums(e2, e2, i1, 1.0, 1.0, e1, 1.0, 1.0, e1, e2, e2)
     noisy_waveform(np.uint64(0), i1, i1, NDTRI_ADDRESS, np.ones(1), e2, e2, e1, i1, 1.0, e2)
     window_sums(e2, e2, np.empty((0, 1), np.bool_), i1, 1.0, np.empty((0, 4)))
+    crossing_indices(e2, e1, np.empty((0, 1), np.bool_), i1, i1, i1.copy(), i1.copy())
+    masked_argmax(e2, np.empty((0, 1), np.bool_), i1.copy())

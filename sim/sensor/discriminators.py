@@ -108,23 +108,21 @@ def crossings(x, v_eff, region, lo, hi, dr):
     rho_first, rho_last : (n,) float64
         Crossing positions from the window start [m].
     """
+    from sim.sensor._wavekernels import crossing_indices
+
     n_samp = x.shape[1]
-    j = np.arange(n_samp)
-    above = x >= v_eff[:, None]
-    prev_above = np.zeros_like(above)
-    prev_above[:, 1:] = above[:, :-1]
-    next_above = np.zeros_like(above)
-    next_above[:, :-1] = above[:, 1:]
-    cand = region & above & (~prev_above | (j == lo[:, None]))
-    fired = cand.any(axis=1)
-    kf = np.argmax(cand, axis=1)
+    x = np.ascontiguousarray(x, dtype=np.float64)
+    v_eff = np.ascontiguousarray(np.broadcast_to(np.asarray(v_eff, dtype=np.float64), (x.shape[0],)))
+    kf, kl = np.empty(x.shape[0], np.int64), np.empty(x.shape[0], np.int64)
+    # first up- and last down-crossing samples in one compiled pass per row (the same indices as
+    # argmax over region & above & (~prev_above | j == lo) and its mirror)
+    fired = crossing_indices(x, v_eff, np.ascontiguousarray(region, dtype=np.bool_),
+                             np.ascontiguousarray(lo, dtype=np.int64), np.ascontiguousarray(hi, dtype=np.int64), kf, kl)
     xk, xkm = _take(x, kf), _take(x, np.maximum(kf - 1, 0))
     interp = (kf > 0) & (xkm < v_eff)
     with np.errstate(divide="ignore", invalid="ignore"):
         frac = np.where(interp, (v_eff - xkm) / (xk - xkm), 1.0)
     rho_first = (kf - 1.0 + frac) * dr
-    cand = region & above & (~next_above | (j == hi[:, None]))
-    kl = n_samp - 1 - np.argmax(cand[:, ::-1], axis=1)
     xk, xkp = _take(x, kl), _take(x, np.minimum(kl + 1, n_samp - 1))
     interp = (kl < n_samp - 1) & (xkp < v_eff)
     with np.errstate(divide="ignore", invalid="ignore"):
@@ -134,8 +132,11 @@ def crossings(x, v_eff, region, lo, hi, dr):
 
 def peak(x, region, dr):
     """Peak sample with log-parabolic interpolation; returns (amplitude [pe-eq], rho_peak [m])."""
+    from sim.sensor._wavekernels import masked_argmax
+
     n_samp = x.shape[1]
-    km = np.argmax(np.where(region, x, -np.inf), axis=1)
+    km = np.empty(x.shape[0], np.int64)  # np.argmax(np.where(region, x, -inf), axis=1), in one pass
+    masked_argmax(np.ascontiguousarray(x, dtype=np.float64), np.ascontiguousarray(region, dtype=np.bool_), km)
     ya, yb, yc = (_take(x, np.clip(km + o, 0, n_samp - 1)) for o in (-1, 0, 1))
     use_log = (ya > 0) & (yb > 0) & (yc > 0)
     with np.errstate(divide="ignore", invalid="ignore"):

@@ -596,8 +596,11 @@ def _row_blocks(n_len, limit: int | None = None) -> list[slice]:
     """Contiguous row blocks whose padded size (rows x longest window) stays within ``limit``
     (default _BLOCK_ELEMENTS; photon counting: half of it, its half-step grids are twice as long)."""
     limit = _BLOCK_ELEMENTS if limit is None else int(limit)
+    n_len = np.asarray(n_len)
+    if n_len.size == 0 or n_len.size * int(n_len.max()) <= limit:  # the loop below would not split
+        return [slice(0, len(n_len))]
     blocks, start, longest = [], 0, 0
-    for i, n in enumerate(np.asarray(n_len)):
+    for i, n in enumerate(n_len):
         longest2 = max(longest, int(n))
         if i > start and (i - start + 1) * longest2 > limit:
             blocks.append(slice(start, i))
