@@ -398,3 +398,20 @@ def test_bistatic_angles():
     np.testing.assert_allclose(g, math.acos(0.5 * math.cos(D(40))))
     with pytest.raises(ValueError, match="normal"):
         bistatic_angles(to_source=sun, to_observer=obs, normal=[0, 0, 0.0])
+
+
+@pytest.mark.parametrize("model", MODELS)
+def test_reflectance_from_brdf_is_reflectance_factor_bit_for_bit(model):
+    from sim.sensor import photometry
+
+    """The radiometry evaluates the BRDF once and derives the dataset reflectance from it."""
+    rng = np.random.default_rng(7)
+    i, e = rng.uniform(0, np.pi / 2 + 0.2, (2, 5000))  # beyond the horizon too
+    g = rng.uniform(0, np.pi, 5000)
+    alb = rng.uniform(0.05, 0.4, 5000)
+    kw = dict(incidence_rad=i, emission_rad=e, phase_rad=g, albedo=alb)
+    f_r = photometry.brdf(model, **kw)
+    a = photometry.reflectance_from_brdf(f_r, emission_rad=e)
+    b = photometry.reflectance_factor(model, **kw)
+    assert np.array_equal(a, b)
+    assert np.any(a > 0) and np.any(a == 0)

@@ -45,7 +45,7 @@ __all__ = [
     "MODELS", "HapkeParams", "HAPKE_LUNAR", "lambert", "lommel_seeliger", "lunar_lambert",
     "lunar_lambert_l", "hapke", "hapke_brdf_from_w", "hapke_h_function", "hapke_phase_function",
     "hapke_roughness", "hapke_normal_albedo", "hapke_w_from_normal_albedo", "brdf",
-    "reflectance_factor", "radiance_factor_i_over_f", "monostatic_angles", "bistatic_angles",
+    "reflectance_factor", "reflectance_from_brdf", "radiance_factor_i_over_f", "monostatic_angles", "bistatic_angles",
 ]
 
 MODELS = ("lambert", "lommel_seeliger", "lunar_lambert", "hapke")
@@ -510,7 +510,27 @@ def brdf(model: str, *, incidence_rad, emission_rad, phase_rad, albedo, hapke_pa
 
 
 def _pi_f_cos(model, angle_rad, **kw):
-    return _out(np.pi * np.asarray(brdf(model, **kw)) * np.maximum(np.cos(_f64(angle_rad)), 0.0))
+    return reflectance_from_brdf(brdf(model, **kw), emission_rad=angle_rad)
+
+
+def reflectance_from_brdf(brdf_sr, *, emission_rad):
+    """``pi f_r cos(e)`` from an already evaluated BRDF: the same values, bit for bit, as
+    :func:`reflectance_factor` with the arguments that gave ``brdf_sr`` (one model evaluation
+    instead of two where both are needed).
+
+    Parameters
+    ----------
+    brdf_sr : (...) float
+        BRDF [1/sr] (:func:`brdf`).
+    emission_rad : (...) float
+        Emission angle [rad].
+
+    Returns
+    -------
+    (...) float64
+        Reflectance factor [-].
+    """
+    return _out(np.pi * np.asarray(brdf_sr) * np.maximum(np.cos(_f64(emission_rad)), 0.0))
 
 
 def reflectance_factor(model: str, *, incidence_rad, emission_rad, phase_rad, albedo, hapke_params=None):

@@ -57,8 +57,7 @@ def ray_radiometry(hits: Hits, rays: RayBundle, geom: BeamGeometry, *, sensor, s
         optics_efficiency=sensor.optics_efficiency), 0.0)
     sig_pe = linkbudget.signal_photoelectrons(energy_j=energy, quantum_efficiency=sensor.quantum_efficiency,
                                               wavelength_m=sensor.wavelength_m)
-    refl = photometry.reflectance_factor(surface.photometry, incidence_rad=inc0, emission_rad=inc0,
-                                         phase_rad=np.zeros_like(r_rng), albedo=alb, hapke_params=surface.hapke)
+    refl = photometry.reflectance_from_brdf(f_r, emission_rad=inc0)  # = reflectance_factor(same arguments)
     whit = np.where(hit, w, 0.0)
     hit_frac = whit.sum(axis=1)
     reflect = np.where(hit_frac > 0, np.sum(whit * np.nan_to_num(refl), axis=1) / np.maximum(hit_frac, 1e-300), np.nan)
