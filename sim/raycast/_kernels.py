@@ -174,6 +174,25 @@ def _crossed_face(p, ox, oy, oz, dx, dy, dz, faces, verts, grid, face_slot, slot
 
 
 @njit(nogil=True, cache=True)
+def facet(p, faces, verts):  # pragma: no cover - compiled
+    """First vertex, the two edges from it and the (unnormalised) normal of face ``p``.
+
+    Returns
+    -------
+    tuple of 12 float64
+        ``v0 (3), e1 = v1 - v0 (3), e2 = v2 - v0 (3), n = e1 x e2 (3)`` in the frame of ``verts``.
+    """
+    a, b, c = faces[p, 0], faces[p, 1], faces[p, 2]
+    v0x, v0y, v0z = verts[a, 0], verts[a, 1], verts[a, 2]
+    e1x, e1y, e1z = verts[b, 0] - v0x, verts[b, 1] - v0y, verts[b, 2] - v0z
+    e2x, e2y, e2z = verts[c, 0] - v0x, verts[c, 1] - v0y, verts[c, 2] - v0z
+    nx = e1y * e2z - e1z * e2y
+    ny = e1z * e2x - e1x * e2z
+    nz = e1x * e2y - e1y * e2x
+    return v0x, v0y, v0z, e1x, e1y, e1z, e2x, e2y, e2z, nx, ny, nz
+
+
+@njit(nogil=True, cache=True)
 def refine_hits(o, dn, ts, t32, prim32, uv32, faces, verts, ref_origin, grid, face_slot, slot_face, t_min, t_max,
                 extent_m, backface_miss, range_out, prim_out, normal_out, point_out):  # pragma: no cover
     """Refine backend hits in float64 on the hit facet's plane and fill the outputs.
@@ -231,13 +250,7 @@ def refine_hits(o, dn, ts, t32, prim32, uv32, faces, verts, ref_origin, grid, fa
             t_back = np.float64(t32[i])
             ox, oy, oz = o[i, 0] - ref_origin[0], o[i, 1] - ref_origin[1], o[i, 2] - ref_origin[2]
             for attempt in range(2):
-                a, b, c = faces[p, 0], faces[p, 1], faces[p, 2]
-                v0x, v0y, v0z = verts[a, 0], verts[a, 1], verts[a, 2]
-                e1x, e1y, e1z = verts[b, 0] - v0x, verts[b, 1] - v0y, verts[b, 2] - v0z
-                e2x, e2y, e2z = verts[c, 0] - v0x, verts[c, 1] - v0y, verts[c, 2] - v0z
-                nx = e1y * e2z - e1z * e2y
-                ny = e1z * e2x - e1x * e2z
-                nz = e1x * e2y - e1y * e2x
+                v0x, v0y, v0z, e1x, e1y, e1z, e2x, e2y, e2z, nx, ny, nz = facet(p, faces, verts)
                 nlen = math.sqrt(nx * nx + ny * ny + nz * nz)
                 if not walk or attempt == 1:
                     break

@@ -35,7 +35,7 @@ from llvmlite import ir
 from numba import njit, types
 from numba.extending import intrinsic
 
-from sim.raycast._kernels import _crossed_face
+from sim.raycast._kernels import _crossed_face, facet
 
 __all__ = ["cast_packets", "intersect_packets", "packet_layout"]
 
@@ -455,13 +455,7 @@ def cast_packets(fn, scene, qargs, width, o, d, t_min, t_max, origin, lo, hi, fa
                 if q == p:
                     continue
                 P[k] = q
-                a, b, c = faces[q, 0], faces[q, 1], faces[q, 2]
-                v0x, v0y, v0z = verts[a, 0], verts[a, 1], verts[a, 2]
-                e1x, e1y, e1z = verts[b, 0] - v0x, verts[b, 1] - v0y, verts[b, 2] - v0z
-                e2x, e2y, e2z = verts[c, 0] - v0x, verts[c, 1] - v0y, verts[c, 2] - v0z
-                nx = e1y * e2z - e1z * e2y
-                ny = e1z * e2x - e1x * e2z
-                nz = e1x * e2y - e1y * e2x
+                v0x, v0y, v0z, _, _, _, _, _, _, nx, ny, nz = facet(q, faces, verts)
                 L[_V0X * B + k], L[_V0Y * B + k], L[_V0Z * B + k] = v0x, v0y, v0z
                 L[_NX * B + k], L[_NY * B + k], L[_NZ * B + k] = nx, ny, nz
                 L[_NLEN * B + k] = math.sqrt(nx * nx + ny * ny + nz * nz)
