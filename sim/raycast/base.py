@@ -215,8 +215,11 @@ def _per_ray(value, n: int, name: str, compact: bool = False) -> np.ndarray:
     return np.ascontiguousarray(a)
 
 
-#: Batches of at least this many rays take their outputs from :data:`_OUTPUTS`.
+#: Batches of at least this many rays, and at most :data:`POOLED_MAX_RAYS`, take their outputs
+#: from :data:`_OUTPUTS`.
 POOLED_MIN_RAYS = 1 << 16
+#: Larger batches get plain new arrays: the blocks the pool keeps stay small (<= 2 x 136 MB).
+POOLED_MAX_RAYS = 1 << 21
 #: Bytes of output per ray: range, triangle, normal, point, hit flag.
 _OUTPUT_BYTES_PER_RAY = 8 + 8 + 24 + 24 + 1
 
@@ -231,11 +234,11 @@ class _OutputBlocks:
     ``benchmarks/run_all.py`` 5-10 ns per ray, a tenth of the cast. A block here is handed out
     again only when nothing but the pool refers to it: every array of a result is a view of its
     block and keeps it alive, so a reference count above the pool's own means that some array
-    of the result is still in use. At most ``max_blocks`` blocks are kept; when all are in use,
-    a cast gets ordinary new arrays.
+    of the result is still in use. At most ``max_blocks`` blocks are kept (two: a result being
+    used while the next cast runs); when all are in use, a cast gets ordinary new arrays.
     """
 
-    def __init__(self, max_blocks: int = 3):
+    def __init__(self, max_blocks: int = 2):
         self.max_blocks = int(max_blocks)
         self._blocks: list[np.ndarray] = []
         self._lock = threading.Lock()
@@ -463,7 +466,7 @@ class RayCaster(abc.ABC):
                                         min_range_m=min_range_m, finite=not own_checks, compact_limits=own_checks)
         n = o.shape[0]
         # every element is written by the chunk kernels (NaN / -1 on a miss)
-        if n >= POOLED_MIN_RAYS:
+        if POOLED_MIN_RAYS <= n <= POOLED_MAX_RAYS:
             range_m, prim_id, normal, point, hit = _OUTPUTS.take(n)
         else:
             range_m, prim_id = np.empty(n), np.empty(n, dtype=np.int64)
