@@ -1,4 +1,4 @@
-"""Embree ray packets (sim.raycast.embree_caster, sim.raycast._kernels.cast_packets): the
+"""Embree ray packets (sim.raycast.embree_caster, sim.raycast._packets.cast_packets): the
 same first-hit triangles and ranges as one-ray-at-a-time casting, including the rays that
 Embree's coherent packet traversal gets wrong (near-zero direction components, several
 direction octants in one packet); the packet route is really taken and can be switched off;
