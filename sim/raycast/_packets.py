@@ -48,16 +48,16 @@ _COHERENT_MIN_COMPONENT = 1e-6
 _FMAX = 1.7976931348623157e308
 
 #: Rays per block of :func:`cast_packets` (a multiple of 16, the widest packet): the stride of
-#: the scratch rows. 48 keeps the float64 rows (15 kB) in the L1 cache across Embree calls and
+#: the scratch rows. 48 keeps the float64 rows (13 kB) in the L1 cache across Embree calls and
 #: measured ~2 % faster than 64 (row stride 384 B: fewer 4 kB-aliased loads and stores).
 _BLOCK = 48
-# float64 rows of the block scratch: body-frame origin; origin in the mesh frame (later in the
-# refinement frame); unit direction; ray start (ts); limits; backend tfar; norm; facet vertices,
-# normal and its length; the backend's distance and barycentrics; the outputs.
-(_BX, _BY, _BZ, _OX, _OY, _OZ, _DX, _DY, _DZ, _TS, _TMIN, _TMAX, _TFAR, _BAD,
+# float64 rows of the block scratch: body-frame origin; unit direction; ray start (ts); range
+# limits; bad-ray flag; facet vertices, normal and its length; the backend's distance and
+# barycentrics; walk flag; the outputs and the keep flag.
+(_BX, _BY, _BZ, _DX, _DY, _DZ, _TS, _TMIN, _TMAX, _BAD,
  _V0X, _V0Y, _V0Z, _V1X, _V1Y, _V1Z, _V2X, _V2Y, _V2Z, _NX, _NY, _NZ, _NLEN, _TBACK, _U, _V, _WALK,
- _RT, _RNX, _RNY, _RNZ, _RPX, _RPY, _RPZ, _KEEP) = range(39)
-_ROWS = 39
+ _RT, _RNX, _RNY, _RNZ, _RPX, _RPY, _RPZ, _KEEP) = range(35)
+_ROWS = 35
 _U_KEEP, _U_TBACK, _U_U, _U_V = (np.uint64(r * _BLOCK) for r in (_KEEP, _TBACK, _U, _V))
 # float32 rows: the packet's ray fields of the block
 # and the packet class of the ray: -1 inactive (tfar < 0), else its direction octant, plus 8 if
