@@ -133,34 +133,66 @@ def test_scalar_and_per_ray_limits_agree():
     _same(one, c.cast(o[:1], d[:1], max_range_m=4200.0))
 
 
-def _asm(kernel) -> str:
+def _asm(kernel, *args) -> str:
     """Machine code of an uncached copy of a block loop, compiled as cast_packets compiles it."""
-    from sim.raycast import _packets
-
     fn = njit(nogil=True, error_model="numpy")(kernel.py_func)
-    L = np.zeros(_packets._ROWS * _packets._BLOCK)
-    F = np.zeros(_packets._FROWS * _packets._BLOCK, np.float32)
-    if kernel is _packets._prepare_block:
-        o = np.zeros((4, 3)).reshape(-1)
-        fn(o, o, np.zeros(1), np.ones(1), 0, 0, np.zeros(3), -np.ones(3), np.ones(3), 1e37, L, F)
-    elif kernel is _packets._face_geometry:
-        fn(L, 0, 1.0)
-    else:
-        fn(L, 0, 0.0, 0.0, 0.0, 1.0, False)
+    fn(*args)
     return fn.inspect_asm(fn.signatures[0])
 
 
-@pytest.mark.parametrize("name, ops", [("_prepare_block", ("divpd", "sqrtpd")), ("_face_geometry", ("sqrtpd",)),
-                                       ("_hit_outputs", ("divpd",))])
-def test_block_loops_are_vectorised(name, ops):
+@pytest.mark.parametrize("width", [4, 8, 16])
+def test_block_loops_are_vectorised(width):
     """The speed of the packet route rests on LLVM vectorising these loops (packed float64
-    division and square root, ``divpd`` / ``sqrtpd`` in SSE2, AVX or AVX-512 form); a branch or
-    an aliasing store added to them would silently make them scalar again."""
+    division and square root, ``divpd`` / ``sqrtpd`` in SSE2, AVX or AVX-512 form); a branch, an
+    aliasing store or a run-time packet offset added to them would silently make them scalar
+    again."""
     from sim.raycast import _packets
+    from sim.raycast.embree_caster import _packet_scratch
 
-    asm = _asm(getattr(_packets, name))
-    for op in ops:
-        assert re.search(rf"\bv?{op}\b", asm), f"{name} has no packed {op}"
+    B = _packets._BLOCK
+    L, C = np.zeros(_packets._ROWS * B), np.zeros(B, np.float32)
+    rh_f, _, _ = _packet_scratch(width, _packets.BLOCK_PACKETS[width])
+    o = np.zeros(12)
+    box = np.zeros(3), -np.ones(3), np.ones(3)
+    kernels = _packets._block_kernels(width)
+    for name, asm, ops in [
+            ("prepare", _asm(kernels.prepare, o, o, np.zeros(1), np.ones(1), 0, 0, *box, 1e37, L, C, rh_f, width),
+             ("divpd", "sqrtpd")),
+            ("_face_geometry", _asm(_packets._face_geometry, L, 0, 1.0), ("sqrtpd",)),
+            ("_hit_outputs", _asm(_packets._hit_outputs, L, 0, 0.0, 0.0, 0.0, 1.0, False), ("divpd",))]:
+        for op in ops:
+            assert re.search(rf"\bv?{op}\b", asm), f"{name} has no packed {op}"
+
+
+@pytest.mark.parametrize("width", [4, 8])
+def test_narrower_packets_give_the_same_bits(monkeypatch, width):
+    """``SIM_EMBREE_PACKETS=4`` / ``8`` caps the packet width (devices without 16-wide packets
+    run these): the same bits as the per-ray kernels, and as the widest packets."""
+    dem, mesh = _dem_mesh()
+    kw = dict(backface_miss=True, refine=mesh.refinement(), n_threads=2)
+    wide = make_caster(mesh.vertices_local, mesh.faces, mesh.origin_body_m, **kw)
+    monkeypatch.setenv("SIM_EMBREE_PACKETS", str(width))
+    narrow = make_caster(mesh.vertices_local, mesh.faces, mesh.origin_body_m, **kw)
+    per_ray = _PerRayKernels(mesh.vertices_local, mesh.faces, mesh.origin_body_m, **kw)
+    assert narrow.packets and narrow.packet_width == width and per_ray.packet_width == width
+    n = 20_003
+    o, d = _dem_rays(dem, n, seed=5)
+    lim = dict(max_range_m=np.random.default_rng(6).uniform(3_000, 9_000, n), min_range_m=100.0)
+    ref = narrow.cast(o, d, **lim)
+    assert 0.5 < ref.hit.mean() < 0.99
+    _same(ref, per_ray.cast(o, d, **lim))
+    _same(ref, wide.cast(o, d, **lim))
+    v, f, origin, size = _terrain()
+    o2, d2 = _adversarial_rays(size, origin, n=20_000)
+    _same(make_caster(v, f, origin, backface_miss=True).cast(o2, d2),
+          _PerRayKernels(v, f, origin, backface_miss=True).cast(o2, d2))
+
+
+def test_packet_width_setting_is_checked(monkeypatch):
+    v, f, origin, _ = _terrain(16)
+    monkeypatch.setenv("SIM_EMBREE_PACKETS", "12")
+    with pytest.raises(ValueError, match=r"SIM_EMBREE_PACKETS must be one of 0, 1, 4, 8, 16.*'12'"):
+        make_caster(v, f, origin)
 
 
 def test_large_results_are_never_overwritten_and_their_memory_is_reused():

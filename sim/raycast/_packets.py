@@ -2,16 +2,18 @@
 float64 cast of :class:`sim.raycast.EmbreeCaster` around them (:func:`cast_packets`).
 
 :func:`cast_packets` takes the rays of a piece in blocks of ``_BLOCK`` rays held as
-structure-of-arrays rows of scratch arrays whose row stride is a compile-time constant. The
-float64 loops over a block (normalise and clip, :func:`_prepare_block`; the float32 packet
-fields; the hit facet's normal and the "far inside its triangle" test, :func:`_face_geometry`;
-the range on the facet's plane, normal and hit point, :func:`_hit_outputs`) are then plain
-loops over contiguous rows that LLVM vectorises (AVX2 / AVX-512 ``vdivpd``, ``vsqrtpd``) without
-run-time alias checks. Per ray and scalar stay only the gather of the hit triangle's float64
-vertices, the rare walk to the triangle the float64 ray crosses
-(:func:`sim.raycast._kernels._crossed_face`), and, per packet of ``width`` rays, the Embree call
-(``rtcIntersect{4,8,16}`` by raw function pointer of the libembree4 that embreex loaded,
-:func:`_call_c4`; no compiled extension of our own).
+structure-of-arrays rows of scratch arrays whose row stride is a compile-time constant, and
+the ``_BLOCK / width`` ray packets of a block side by side. The float64 loops over a block
+(normalise, clip and round straight into the packets' fields, ``prepare`` of
+:func:`_block_kernels`; the hit facet's normal and the "far inside its triangle" test,
+:func:`_face_geometry`; the range on the facet's plane, normal and hit point,
+:func:`_hit_outputs`) are then plain loops over contiguous rows that LLVM vectorises (AVX2 /
+AVX-512 ``vdivpd``, ``vsqrtpd``). The loops that touch the packets are compiled once per packet
+width (:func:`_block_kernels`), so that every field offset is a constant. Per ray and scalar
+stay only the gather of the hit triangle's float64 vertices, the rare walk to the triangle the
+float64 ray crosses (:func:`sim.raycast._kernels._crossed_face`), and, per packet of ``width``
+rays, the Embree call (``rtcIntersect{4,8,16}`` by raw function pointer of the libembree4 that
+embreex loaded, :func:`_call_c4`; no compiled extension of our own).
 
 The arithmetic is the one of :func:`sim.raycast._kernels.prepare_rays` and
 :func:`~sim.raycast._kernels.refine_hits`, operation for operation, in IEEE float64 without
@@ -28,7 +30,9 @@ References
 
 from __future__ import annotations
 
+import functools
 import math
+from types import SimpleNamespace
 
 import numpy as np
 from llvmlite import ir
@@ -37,7 +41,7 @@ from numba.extending import intrinsic
 
 from sim.raycast._kernels import _crossed_face, facet
 
-__all__ = ["cast_packets", "intersect_packets", "packet_layout"]
+__all__ = ["BLOCK_PACKETS", "cast_packets", "intersect_packets", "packet_layout"]
 
 _INVALID_ID = 0xFFFFFFFF
 #: Bytes from the coherent to the incoherent ``RTCIntersectArguments`` in the query buffer.
@@ -58,13 +62,11 @@ _BLOCK = 48
  _V0X, _V0Y, _V0Z, _V1X, _V1Y, _V1Z, _V2X, _V2Y, _V2Z, _NX, _NY, _NZ, _NLEN, _TBACK, _U, _V, _WALK,
  _RT, _RNX, _RNY, _RNZ, _RPX, _RPY, _RPZ, _KEEP) = range(35)
 _ROWS = 35
-_U_KEEP, _U_TBACK, _U_U, _U_V = (np.uint64(r * _BLOCK) for r in (_KEEP, _TBACK, _U, _V))
-# float32 rows: the packet's ray fields of the block
-# and the packet class of the ray: -1 inactive (tfar < 0), else its direction octant, plus 8 if
-# a direction component is below _COHERENT_MIN_COMPONENT in magnitude (see _fill_packet)
-_FOX, _FOY, _FOZ, _FDX, _FDY, _FDZ, _FTFAR, _FCODE = range(8)
-_FROWS = 8
-_U_FOX, _U_FOY, _U_FOZ, _U_FDX, _U_FDY, _U_FDZ, _U_FTFAR, _U_FCODE = (np.uint64(r * _BLOCK) for r in range(8))
+#: Ray packets per block, by packet width.
+BLOCK_PACKETS = {w: _BLOCK // w for w in (4, 8, 16)}
+#: 4-byte words per lane of Embree's ``RTCRayHit{4,8,16}`` as :func:`packet_layout` allocates it
+#: (21 fields, and room for ``instPrimID`` of Embree builds with instance arrays).
+_PACKET_WORDS = 24
 
 
 def packet_layout(width: int) -> dict[str, int]:
@@ -84,7 +86,7 @@ def packet_layout(width: int) -> dict[str, int]:
     names = ("org_x", "org_y", "org_z", "tnear", "dir_x", "dir_y", "dir_z", "time", "tfar", "mask", "id", "flags",
              "Ng_x", "Ng_y", "Ng_z", "u", "v", "primID", "geomID", "instID", "instPrimID")
     out = {n: k * width for k, n in enumerate(names)}
-    out["words"] = (len(names) + 3) * width
+    out["words"] = _PACKET_WORDS * width
     return out
 
 
@@ -200,101 +202,199 @@ def intersect_packets(fn, scene, qargs, width, org32, dir32, tfar32, rh_f, rh_u,
 
 
 # ---------------------------------------------------------------------------- the fused cast
-# Block scratch: L (_ROWS * _BLOCK,) float64, F (_FROWS * _BLOCK,) float32, P (_BLOCK,) int64
-# (hit triangle), row r of ray k at r * _BLOCK + k.
+# Block scratch: L (_ROWS * _BLOCK,) float64, row r of ray k at r * _BLOCK + k; C (_BLOCK,)
+# float32, the packet class of each ray; P (_BLOCK,) int64, the hit triangle; and the block's
+# _BLOCK // w ray packets, one after the other (packet p holds rays p w .. p w + w - 1).
 
 
-@njit(nogil=True, cache=True, error_model="numpy")
-def _prepare_block(o, d, t_min, t_max, i0, m, origin, lo, hi, far_f32, L, F):  # pragma: no cover - compiled
-    """Normalise, clip and round rays ``i0 .. i0 + m - 1`` (as :func:`~sim.raycast._kernels.prepare_rays`).
+@functools.cache
+def _block_kernels(width: int):
+    """The loops of :func:`cast_packets` that touch the ray packets, for packets of ``width``
+    rays. Every field offset is a compile-time constant here, so LLVM can prove that the
+    stores of a loop over the lanes of a packet do not overlap and vectorises it (with
+    run-time offsets it keeps it scalar). The lane count ``lanes`` (= ``width``) is passed as a
+    run-time value: LLVM leaves loops with a constant trip count below 16 scalar.
 
-    ``o`` and ``d`` are the flat (3 n,) views of the origins and directions (indexed without
-    the wrap-around of negative indices). ``t_min`` and ``t_max`` have one element per ray of
-    the piece, or one for all. Returns the
-    number of rays with a non-finite origin or direction or a zero direction (the caller then
-    stops, nothing of the block cast).
+    Returns
+    -------
+    types.SimpleNamespace
+        ``prepare``, ``packet_mask``, ``read_hits`` and ``cast`` (the whole piece), compiled on
+        first use (cached on disk per width).
     """
-    B = _BLOCK
-    one_min, one_max = t_min.shape[0] == 1, t_max.shape[0] == 1
-    for k in range(m):  # in: a transpose to rows (few base pointers for the loop below)
-        i = np.uint64(i0 + k)
-        j = np.uint64(3) * i
-        L[_BX * B + k], L[_BY * B + k], L[_BZ * B + k] = o[j], o[j + np.uint64(1)], o[j + np.uint64(2)]
-        L[_DX * B + k], L[_DY * B + k], L[_DZ * B + k] = d[j], d[j + np.uint64(1)], d[j + np.uint64(2)]
-        L[_TMIN * B + k] = t_min[0] if one_min else t_min[i]
-        L[_TMAX * B + k] = t_max[0] if one_max else t_max[i]
-    ox0, oy0, oz0 = origin[0], origin[1], origin[2]
-    lox, loy, loz, hix, hiy, hiz = lo[0], lo[1], lo[2], hi[0], hi[1], hi[2]
-    bad = 0
-    for k in range(m):
-        bx, by, bz = L[_BX * B + k], L[_BY * B + k], L[_BZ * B + k]
-        dx, dy, dz = L[_DX * B + k], L[_DY * B + k], L[_DZ * B + k]
-        finite = ((abs(bx) <= _FMAX) & (abs(by) <= _FMAX) & (abs(bz) <= _FMAX)
-                  & (abs(dx) <= _FMAX) & (abs(dy) <= _FMAX) & (abs(dz) <= _FMAX))
-        norm = math.sqrt(dx * dx + dy * dy + dz * dz)
-        bad += np.int64((norm == 0.0) | (not finite))
-        dx, dy, dz = dx / norm, dy / norm, dz / norm
-        ox, oy, oz = bx - ox0, by - oy0, bz - oz0
-        # the slab test of prepare_rays, axis by axis
-        t_in, t_out = -math.inf, math.inf
-        inv = 1.0 / (dx if dx != 0.0 else 1e-300)
-        t1, t2 = (lox - ox) * inv, (hix - ox) * inv
-        t_in, t_out = max(t_in, min(t1, t2)), min(t_out, max(t1, t2))
-        inv = 1.0 / (dy if dy != 0.0 else 1e-300)
-        t1, t2 = (loy - oy) * inv, (hiy - oy) * inv
-        t_in, t_out = max(t_in, min(t1, t2)), min(t_out, max(t1, t2))
-        inv = 1.0 / (dz if dz != 0.0 else 1e-300)
-        t1, t2 = (loz - oz) * inv, (hiz - oz) * inv
-        t_in, t_out = max(t_in, min(t1, t2)), min(t_out, max(t1, t2))
-        start = max(L[_TMIN * B + k], t_in)
-        stop = min(L[_TMAX * B + k], t_out)
-        ok = start <= stop
-        L[_DX * B + k], L[_DY * B + k], L[_DZ * B + k] = dx, dy, dz
-        L[_TS * B + k] = start
-        L[_BAD * B + k] = 1.0 if (norm == 0.0) | (not finite) else 0.0
-        tfar = min((stop - start) * (1.0 + 1e-5) + 1e-2, far_f32) if ok else -1.0
-        F[_FOX * B + k] = np.float32(ox + start * dx if ok else ox)
-        F[_FOY * B + k] = np.float32(oy + start * dy if ok else oy)
-        F[_FOZ * B + k] = np.float32(oz + start * dz if ok else oz)
-        fx, fy, fz, ft = np.float32(dx), np.float32(dy), np.float32(dz), np.float32(tfar)
-        F[_FDX * B + k], F[_FDY * B + k], F[_FDZ * B + k], F[_FTFAR * B + k] = fx, fy, fz, ft
-        code = np.float32((fx < 0.0) + 2 * (fy < 0.0) + 4 * (fz < 0.0)
-                          + 8 * (min(abs(fx), abs(fy), abs(fz)) < _COHERENT_MIN_COMPONENT))
-        F[_FCODE * B + k] = code if ft >= 0.0 else np.float32(-1.0)
-    return bad
+    w = int(width)
+    n_pk, pw = _BLOCK // w, _PACKET_WORDS * w
+    # word offsets of the packet fields the loops write or read (see packet_layout)
+    f_ox, f_oy, f_oz, f_dx, f_dy, f_dz, f_tfar = 0, w, 2 * w, 4 * w, 5 * w, 6 * w, 8 * w
+    f_u, f_v, f_prim, f_geom = 15 * w, 16 * w, 17 * w, 18 * w
 
+    @njit(nogil=True, cache=True, error_model="numpy", inline="always")
+    def prepare(o, d, t_min, t_max, i0, m, origin, lo, hi, far_f32, L, C, rh_f, lanes):  # pragma: no cover - compiled
+        """Normalise, clip and round rays ``i0 .. i0 + m - 1`` into the block's packets (as
+        :func:`~sim.raycast._kernels.prepare_rays`).
 
-@njit(nogil=True, cache=True, error_model="numpy")
-def _fill_block_packet(F, k0, mm, w, rh_f, rh_u, valid):  # pragma: no cover - compiled
-    """Copy rays ``k0 .. k0 + mm - 1`` of the block into the packet and set its lane mask (as
-    :func:`_fill_packet`; ``tnear``, ``time``, ``mask``, ``id`` and ``flags`` are set once per piece).
+        ``o`` and ``d`` are the flat (3 n,) views of the origins and directions (indexed without
+        the wrap-around of negative indices). ``t_min`` and ``t_max`` have one element per ray of
+        the piece, or one for all. Lanes ``m ..`` of a last block get inactive rays. Returns the
+        number of rays with a non-finite origin or direction or a zero direction (the caller then
+        stops, nothing of the block cast). ``C[k]`` is the packet class of ray ``k``: -1 inactive
+        (``tfar < 0``), else its direction octant, plus 8 if a direction component is below
+        ``_COHERENT_MIN_COMPONENT`` in magnitude (see :func:`_fill_packet`).
+        """
+        B = _BLOCK
+        one_min, one_max = t_min.shape[0] == 1, t_max.shape[0] == 1
+        for k in range(m):  # in: a transpose to rows (few base pointers for the loop below)
+            i = np.uint64(i0 + k)
+            j = np.uint64(3) * i
+            L[_BX * B + k], L[_BY * B + k], L[_BZ * B + k] = o[j], o[j + np.uint64(1)], o[j + np.uint64(2)]
+            L[_DX * B + k], L[_DY * B + k], L[_DZ * B + k] = d[j], d[j + np.uint64(1)], d[j + np.uint64(2)]
+            L[_TMIN * B + k] = t_min[0] if one_min else t_min[i]
+            L[_TMAX * B + k] = t_max[0] if one_max else t_max[i]
+        for k in range(m, B):  # beyond the last ray: a ray at the mesh origin, empty limits
+            L[_BX * B + k], L[_BY * B + k], L[_BZ * B + k] = origin[0], origin[1], origin[2]
+            L[_DX * B + k], L[_DY * B + k], L[_DZ * B + k] = 0.0, 0.0, 1.0
+            L[_TMIN * B + k], L[_TMAX * B + k] = 0.0, -1.0
+        ox0, oy0, oz0 = origin[0], origin[1], origin[2]
+        lox, loy, loz, hix, hiy, hiz = lo[0], lo[1], lo[2], hi[0], hi[1], hi[2]
+        bad = 0
+        for p in range(n_pk):
+            for lane in range(lanes):
+                k = p * w + lane
+                q = p * pw + lane
+                bx, by, bz = L[_BX * B + k], L[_BY * B + k], L[_BZ * B + k]
+                dx, dy, dz = L[_DX * B + k], L[_DY * B + k], L[_DZ * B + k]
+                finite = ((abs(bx) <= _FMAX) & (abs(by) <= _FMAX) & (abs(bz) <= _FMAX)
+                          & (abs(dx) <= _FMAX) & (abs(dy) <= _FMAX) & (abs(dz) <= _FMAX))
+                norm = math.sqrt(dx * dx + dy * dy + dz * dz)
+                bad += np.int64((norm == 0.0) | (not finite))
+                dx, dy, dz = dx / norm, dy / norm, dz / norm
+                ox, oy, oz = bx - ox0, by - oy0, bz - oz0
+                # the slab test of prepare_rays, axis by axis
+                t_in, t_out = -math.inf, math.inf
+                inv = 1.0 / (dx if dx != 0.0 else 1e-300)
+                t1, t2 = (lox - ox) * inv, (hix - ox) * inv
+                t_in, t_out = max(t_in, min(t1, t2)), min(t_out, max(t1, t2))
+                inv = 1.0 / (dy if dy != 0.0 else 1e-300)
+                t1, t2 = (loy - oy) * inv, (hiy - oy) * inv
+                t_in, t_out = max(t_in, min(t1, t2)), min(t_out, max(t1, t2))
+                inv = 1.0 / (dz if dz != 0.0 else 1e-300)
+                t1, t2 = (loz - oz) * inv, (hiz - oz) * inv
+                t_in, t_out = max(t_in, min(t1, t2)), min(t_out, max(t1, t2))
+                start = max(L[_TMIN * B + k], t_in)
+                stop = min(L[_TMAX * B + k], t_out)
+                ok = start <= stop
+                L[_DX * B + k], L[_DY * B + k], L[_DZ * B + k] = dx, dy, dz
+                L[_TS * B + k] = start
+                L[_BAD * B + k] = 1.0 if (norm == 0.0) | (not finite) else 0.0
+                tfar = min((stop - start) * (1.0 + 1e-5) + 1e-2, far_f32) if ok else -1.0
+                rh_f[q + f_ox] = np.float32(ox + start * dx if ok else ox)
+                rh_f[q + f_oy] = np.float32(oy + start * dy if ok else oy)
+                rh_f[q + f_oz] = np.float32(oz + start * dz if ok else oz)
+                fx, fy, fz, ft = np.float32(dx), np.float32(dy), np.float32(dz), np.float32(tfar)
+                rh_f[q + f_dx], rh_f[q + f_dy], rh_f[q + f_dz], rh_f[q + f_tfar] = fx, fy, fz, ft
+                code = np.float32((fx < 0.0) + 2 * (fy < 0.0) + 4 * (fz < 0.0)
+                                  + 8 * (min(abs(fx), abs(fy), abs(fz)) < _COHERENT_MIN_COMPONENT))
+                C[k] = code if ft >= 0.0 else np.float32(-1.0)
+        return bad
 
-    Returns the number of active lanes, negated when the packet must be traced incoherently.
-    """
-    # word offsets of the packet's fields (unsigned: no wrap-around of negative indices, and no
-    # array views, whose reference counting would cost atomic operations per packet)
-    uw = np.uint64(w)
-    ox_, oy_, oz_ = np.uint64(0), uw, np.uint64(2) * uw
-    dx_, dy_, dz_, tf_ = np.uint64(4) * uw, np.uint64(5) * uw, np.uint64(6) * uw, np.uint64(8) * uw
-    pr_, ge_ = np.uint64(17) * uw, np.uint64(18) * uw
-    for j in range(mm):
-        k = np.uint64(k0 + j)
-        ju = np.uint64(j)
-        rh_f[ox_ + ju], rh_f[oy_ + ju], rh_f[oz_ + ju] = F[_U_FOX + k], F[_U_FOY + k], F[_U_FOZ + k]
-        rh_f[dx_ + ju], rh_f[dy_ + ju], rh_f[dz_ + ju] = F[_U_FDX + k], F[_U_FDY + k], F[_U_FDZ + k]
-        rh_f[tf_ + ju] = F[_U_FTFAR + k]
-    n_act = 0
-    lo_code, hi_code = np.float32(99.0), np.float32(-1.0)
-    for j in range(w):
-        ju = np.uint64(j)
-        code = F[_U_FCODE + np.uint64(k0 + j)] if j < mm else np.float32(-1.0)
-        act = code >= 0.0
-        valid[j] = -1 if act else 0
-        rh_u[pr_ + ju], rh_u[ge_ + ju] = _INVALID_ID, _INVALID_ID
-        n_act += np.int64(act)
-        lo_code = min(lo_code, code if act else np.float32(99.0))
-        hi_code = max(hi_code, code)
-    return n_act if lo_code == hi_code and hi_code < 8.0 else (0 if n_act == 0 else -n_act)
+    @njit(nogil=True, cache=True, error_model="numpy")
+    def packet_mask(C, p, rh_u, valid):  # pragma: no cover - compiled
+        """Lane mask of packet ``p`` of the block, its hit fields reset (Embree leaves them on a
+        miss). Returns the number of active lanes, negated when the packet must be traced
+        incoherently (as :func:`_fill_packet`)."""
+        n_act = 0
+        lo_code, hi_code = np.float32(99.0), np.float32(-1.0)
+        for lane in range(w):
+            code = C[p * w + lane]
+            act = code >= 0.0
+            valid[p * w + lane] = -1 if act else 0
+            rh_u[p * pw + f_prim + lane], rh_u[p * pw + f_geom + lane] = _INVALID_ID, _INVALID_ID
+            n_act += np.int64(act)
+            lo_code = min(lo_code, code if act else np.float32(99.0))
+            hi_code = max(hi_code, code)
+        return n_act if lo_code == hi_code and hi_code < 8.0 else (0 if n_act == 0 else -n_act)
+
+    @njit(nogil=True, cache=True, error_model="numpy")
+    def read_hits(m, L, P, rh_f, rh_u, valid, lanes):  # pragma: no cover - compiled
+        """Hit triangle (-1: none), keep flag, backend distance and barycentrics of the block's
+        first ``m`` rays, from its packets."""
+        B = _BLOCK
+        for p in range(n_pk):
+            for lane in range(lanes):
+                k = p * w + lane
+                q = p * pw + lane
+                hit = (k < m) & (valid[k] != 0) & (rh_u[q + f_geom] != _INVALID_ID)
+                P[k] = np.int64(np.int32(rh_u[q + f_prim])) if hit else -1
+                L[_KEEP * B + k] = 1.0 if hit else 0.0
+                L[_TBACK * B + k] = np.float64(rh_f[q + f_tfar])
+                L[_U * B + k], L[_V * B + k] = np.float64(rh_f[q + f_u]), np.float64(rh_f[q + f_v])
+
+    @njit(nogil=True, cache=True, error_model="numpy")
+    def cast(fn, scene, qargs, o, d, t_min, t_max, origin, lo, hi, far_f32, faces, verts, ref_origin, grid,
+             face_slot, slot_face, extent_m, backface_miss, rh_f, rh_u, valid, range_out, prim_out, normal_out,
+             point_out, hit_out):  # pragma: no cover - compiled
+        """:func:`cast_packets` for packets of ``width`` rays."""
+        n = o.shape[0]
+        B = _BLOCK
+        walk = grid[4] != 0
+        lanes = rh_u.shape[0] // (n_pk * _PACKET_WORDS)  # = w, as a run-time value
+        rx, ry, rz = ref_origin[0], ref_origin[1], ref_origin[2]
+        rh_addr, v_addr = rh_f.ctypes.data, valid.ctypes.data
+        L = np.empty(_ROWS * B)
+        C = np.empty(B, np.float32)
+        P = np.empty(B, np.int64)
+        for p in range(n_pk):  # the fields no loop below writes
+            _fill_packet_common(rh_u[p * pw:(p + 1) * pw], w, 9 * w, 10 * w, 11 * w, 17 * w, 18 * w, 19 * w)
+            for j in range(w):
+                rh_f[p * pw + 3 * w + j] = 0.0  # tnear
+                rh_f[p * pw + 7 * w + j] = 0.0  # time
+        # flat views, indexed with unsigned integers (no wrap-around of negative indices)
+        o_flat, d_flat, faces_flat, verts_flat = o.reshape(-1), d.reshape(-1), faces.reshape(-1), verts.reshape(-1)
+        normal_flat, point_flat = normal_out.reshape(-1), point_out.reshape(-1)
+        for b0 in range(0, n, B):
+            m = min(n - b0, B)
+            if prepare(o_flat, d_flat, t_min, t_max, b0, m, origin, lo, hi, far_f32, L, C, rh_f, lanes):
+                for k in range(m):
+                    if L[_BAD * B + k] != 0.0:
+                        return b0 + k
+            for p in range(n_pk):  # packets: groups of w rays counted from the piece start
+                if p * w >= m:
+                    break
+                active = packet_mask(C, p, rh_u, valid)
+                if active:
+                    _call_c4(fn, v_addr + 4 * p * w, scene, rh_addr + 4 * p * pw,
+                             qargs if active > 0 else qargs + _QARGS_STRIDE)
+            read_hits(m, L, P, rh_f, rh_u, valid, lanes)
+            _gather_faces(L, P, m, faces_flat, verts_flat)
+            _face_geometry(L, m, extent_m)
+            if walk:  # to the triangle the float64 ray crosses, for hits near an edge (~2 %)
+                for k in range(m):
+                    p = P[k]
+                    if p < 0 or L[_WALK * B + k] == 0.0:
+                        continue
+                    q = _crossed_face(p, L[_BX * B + k] - rx, L[_BY * B + k] - ry, L[_BZ * B + k] - rz,
+                                      L[_DX * B + k], L[_DY * B + k], L[_DZ * B + k], faces, verts, grid, face_slot,
+                                      slot_face)
+                    if q == p:
+                        continue
+                    P[k] = q
+                    v0x, v0y, v0z, _, _, _, _, _, _, nx, ny, nz = facet(q, faces, verts)
+                    L[_V0X * B + k], L[_V0Y * B + k], L[_V0Z * B + k] = v0x, v0y, v0z
+                    L[_NX * B + k], L[_NY * B + k], L[_NZ * B + k] = nx, ny, nz
+                    L[_NLEN * B + k] = math.sqrt(nx * nx + ny * ny + nz * nz)
+            _hit_outputs(L, m, rx, ry, rz, extent_m, backface_miss)
+            for k in range(m):
+                i = np.uint64(b0 + k)
+                j = np.uint64(3) * i
+                j1, j2 = j + np.uint64(1), j + np.uint64(2)
+                keep = L[_KEEP * B + k] != 0.0
+                range_out[i] = L[_RT * B + k]
+                prim_out[i] = P[k] if keep else -1
+                hit_out[i] = keep
+                normal_flat[j], normal_flat[j1], normal_flat[j2] = L[_RNX * B + k], L[_RNY * B + k], L[_RNZ * B + k]
+                point_flat[j], point_flat[j1], point_flat[j2] = L[_RPX * B + k], L[_RPY * B + k], L[_RPZ * B + k]
+        return -1
+
+    return SimpleNamespace(prepare=prepare, packet_mask=packet_mask, read_hits=read_hits, cast=cast)
 
 
 @njit(nogil=True, cache=True, error_model="numpy")
@@ -366,10 +466,9 @@ def _gather_faces(L, P, m, faces, verts):  # pragma: no cover - compiled
         L[_V2X * B + k], L[_V2Y * B + k], L[_V2Z * B + k] = verts[c], verts[c + u1], verts[c + u2]
 
 
-@njit(nogil=True, cache=True, error_model="numpy")
 def cast_packets(fn, scene, qargs, width, o, d, t_min, t_max, origin, lo, hi, far_f32, faces, verts, ref_origin,
                  grid, face_slot, slot_face, extent_m, backface_miss, rh_f, rh_u, valid, range_out, prim_out,
-                 normal_out, point_out, hit_out):  # pragma: no cover
+                 normal_out, point_out, hit_out):
     """The whole float64 cast of one piece of rays, ``width`` rays per Embree packet call.
 
     Parameters
@@ -391,10 +490,10 @@ def cast_packets(fn, scene, qargs, width, o, d, t_min, t_max, origin, lo, hi, fa
         As :func:`sim.raycast._kernels.prepare_rays`.
     faces, verts, ref_origin, grid, face_slot, slot_face, extent_m, backface_miss
         As :func:`sim.raycast._kernels.refine_hits`.
-    rh_f, rh_u : (packet_layout(width)["words"],) float32 and uint32 views of one buffer
-        aligned to 64 bytes: the ray packet.
-    valid : (width,) int32, aligned to 64 bytes
-        Packet lane mask (-1 active, 0 inactive).
+    rh_f, rh_u : (BLOCK_PACKETS[width] * packet_layout(width)["words"],) float32 and uint32
+        views of one buffer aligned to 64 bytes: the ray packets of a block, one after the other.
+    valid : (BLOCK_PACKETS[width] * width,) int32, aligned to 64 bytes
+        Their lane masks (-1 active, 0 inactive).
     range_out, prim_out, normal_out, point_out
         As :func:`sim.raycast._kernels.refine_hits`, (n,) and (n, 3).
     hit_out : (n,) bool, out
@@ -406,68 +505,6 @@ def cast_packets(fn, scene, qargs, width, o, d, t_min, t_max, origin, lo, hi, fa
         Index of the first ray with a non-finite origin or direction or a zero direction
         (nothing cast from its block on), or -1.
     """
-    n = o.shape[0]
-    w = width
-    B = _BLOCK
-    walk = grid[4] != 0
-    rx, ry, rz = ref_origin[0], ref_origin[1], ref_origin[2]
-    rh_addr, v_addr = rh_f.ctypes.data, valid.ctypes.data
-    L = np.empty(_ROWS * B)
-    F = np.empty(_FROWS * B, np.float32)
-    P = np.empty(B, np.int64)
-    _fill_packet_common(rh_u, w, 9 * w, 10 * w, 11 * w, 17 * w, 18 * w, 19 * w)
-    for j in range(w):
-        rh_f[3 * w + j] = 0.0  # tnear
-        rh_f[7 * w + j] = 0.0  # time
-    t_back, u_hit, v_hit = rh_f[8 * w:9 * w], rh_f[15 * w:16 * w], rh_f[16 * w:17 * w]
-    prim_hit, geom_hit = rh_u[17 * w:18 * w], rh_u[18 * w:19 * w]
-    # flat views, indexed with unsigned integers (no wrap-around of negative indices)
-    o_flat, d_flat, faces_flat, verts_flat = o.reshape(-1), d.reshape(-1), faces.reshape(-1), verts.reshape(-1)
-    normal_flat, point_flat = normal_out.reshape(-1), point_out.reshape(-1)
-    for b0 in range(0, n, B):
-        m = min(n - b0, B)
-        if _prepare_block(o_flat, d_flat, t_min, t_max, b0, m, origin, lo, hi, far_f32, L, F):
-            for k in range(m):
-                if L[_BAD * B + k] != 0.0:
-                    return b0 + k
-        for k0 in range(0, m, w):  # packets: groups of w rays counted from the piece start
-            mm = min(m - k0, w)
-            active = _fill_block_packet(F, k0, mm, w, rh_f, rh_u, valid)
-            if active:
-                _call_c4(fn, v_addr, scene, rh_addr, qargs if active > 0 else qargs + _QARGS_STRIDE)
-            for j in range(mm):
-                k = np.uint64(k0 + j)  # unsigned: no wrap-around of negative indices
-                hit = (valid[j] != 0) & (geom_hit[j] != _INVALID_ID)
-                P[k] = np.int64(np.int32(prim_hit[j])) if hit else -1
-                L[_U_KEEP + k] = 1.0 if hit else 0.0
-                L[_U_TBACK + k] = np.float64(t_back[j])
-                L[_U_U + k], L[_U_V + k] = np.float64(u_hit[j]), np.float64(v_hit[j])
-        _gather_faces(L, P, m, faces_flat, verts_flat)
-        _face_geometry(L, m, extent_m)
-        if walk:  # to the triangle the float64 ray crosses, for hits near an edge (~2 %)
-            for k in range(m):
-                p = P[k]
-                if p < 0 or L[_WALK * B + k] == 0.0:
-                    continue
-                q = _crossed_face(p, L[_BX * B + k] - rx, L[_BY * B + k] - ry, L[_BZ * B + k] - rz,
-                                  L[_DX * B + k], L[_DY * B + k], L[_DZ * B + k], faces, verts, grid, face_slot,
-                                  slot_face)
-                if q == p:
-                    continue
-                P[k] = q
-                v0x, v0y, v0z, _, _, _, _, _, _, nx, ny, nz = facet(q, faces, verts)
-                L[_V0X * B + k], L[_V0Y * B + k], L[_V0Z * B + k] = v0x, v0y, v0z
-                L[_NX * B + k], L[_NY * B + k], L[_NZ * B + k] = nx, ny, nz
-                L[_NLEN * B + k] = math.sqrt(nx * nx + ny * ny + nz * nz)
-        _hit_outputs(L, m, rx, ry, rz, extent_m, backface_miss)
-        for k in range(m):
-            i = np.uint64(b0 + k)
-            j = np.uint64(3) * i
-            j1, j2 = j + np.uint64(1), j + np.uint64(2)
-            keep = L[_KEEP * B + k] != 0.0
-            range_out[i] = L[_RT * B + k]
-            prim_out[i] = P[k] if keep else -1
-            hit_out[i] = keep
-            normal_flat[j], normal_flat[j1], normal_flat[j2] = L[_RNX * B + k], L[_RNY * B + k], L[_RNZ * B + k]
-            point_flat[j], point_flat[j1], point_flat[j2] = L[_RPX * B + k], L[_RPY * B + k], L[_RPZ * B + k]
-    return -1
+    return _block_kernels(width).cast(fn, scene, qargs, o, d, t_min, t_max, origin, lo, hi, far_f32, faces, verts,
+                                      ref_origin, grid, face_slot, slot_face, extent_m, backface_miss, rh_f, rh_u,
+                                      valid, range_out, prim_out, normal_out, point_out, hit_out)

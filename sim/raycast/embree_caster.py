@@ -149,17 +149,30 @@ def _fast_attach(scene, device, vertices_local: np.ndarray, faces: np.ndarray, *
 def packets_enabled() -> bool:
     """Whether :class:`EmbreeCaster` may trace ray packets: Embree's C API is reachable and
     ``SIM_EMBREE_PACKETS`` is not ``0`` (a device must still run some packet width natively)."""
-    return _embree_c() is not None and os.environ.get("SIM_EMBREE_PACKETS", "1") != "0"
+    return _embree_c() is not None and _packet_width_cap() > 0
+
+
+def _packet_width_cap() -> int:
+    """Widest packet ``SIM_EMBREE_PACKETS`` allows: ``0`` (one ray at a time), ``4``, ``8`` or
+    ``16`` (also when unset or ``1``: whatever the device runs natively)."""
+    value = os.environ.get("SIM_EMBREE_PACKETS", "1").strip()
+    caps = {"0": 0, "1": 16, "4": 4, "8": 8, "16": 16}
+    if value not in caps:
+        raise ValueError(f"SIM_EMBREE_PACKETS must be one of {', '.join(caps)} "
+                         f"(0: one ray at a time; 4, 8, 16: widest packet), got {value!r}")
+    return caps[value]
 
 
 def _packet_route(dev_ptr: int) -> tuple[int, int] | None:
     """``(width, address of rtcIntersect{width})`` for the widest packet the device runs
-    natively, or None (no native packets, or ``SIM_EMBREE_PACKETS=0``)."""
+    natively (at most ``SIM_EMBREE_PACKETS`` wide), or None (no native packets, or
+    ``SIM_EMBREE_PACKETS=0``)."""
     if not packets_enabled():
         return None
     lib = _embree_c()
+    cap = _packet_width_cap()
     for width, prop in _NATIVE_RAY_PROPERTY.items():
-        if lib.rtcGetDeviceProperty(dev_ptr, prop) == 1:
+        if width <= cap and lib.rtcGetDeviceProperty(dev_ptr, prop) == 1:
             return width, int(ctypes.cast(getattr(lib, f"rtcIntersect{width}"), ctypes.c_void_p).value)
     return None
 
@@ -171,25 +184,38 @@ def _aligned(nbytes: int, align: int = 64) -> np.ndarray:
     return raw[off:off + nbytes]
 
 
-def _packet_scratch(width: int):
-    """Per-call buffers of :func:`sim.raycast._packets.cast_packets`: the ray packet (float32
-    and uint32 views) and the lane mask."""
+def _packet_scratch(width: int, n_packets: int = 1):
+    """Per-call buffers of :mod:`sim.raycast._packets`: ``n_packets`` ray packets side by side
+    (float32 and uint32 views) and their lane masks."""
     from sim.raycast._packets import packet_layout
 
-    buf = _aligned(4 * packet_layout(width)["words"])
-    return buf.view(np.float32), buf.view(np.uint32), _aligned(4 * width).view(np.int32)
+    buf = _aligned(4 * packet_layout(width)["words"] * n_packets)
+    return buf.view(np.float32), buf.view(np.uint32), _aligned(4 * width * n_packets).view(np.int32)
+
+
+def _block_scratch(width: int):
+    """The packet buffers of :func:`sim.raycast._packets.cast_packets`: one block's packets."""
+    from sim.raycast._packets import BLOCK_PACKETS
+
+    return _packet_scratch(width, BLOCK_PACKETS[width])
 
 
 def warm_up_packets() -> None:
-    """Compile (first run on a machine) or load :func:`~sim.raycast._packets.cast_packets` with
-    the argument types :class:`EmbreeCaster` uses, on an empty batch (Embree is not called)."""
+    """Compile (first run on a machine) or load :func:`~sim.raycast._packets.cast_packets` for
+    the packet width this machine's Embree device runs, with the argument types
+    :class:`EmbreeCaster` uses, on an empty batch (Embree is not called)."""
     from sim.raycast._packets import cast_packets
 
+    device = EmbreeCaster._new_device()
+    route = _packet_route(device[2][1]) if device[2] else None
+    if route is None:
+        return
+    width = route[0]
     e3, e1 = np.empty((0, 3)), np.empty(0)
     box = np.array([-1.0, -1.0, -1.0]), np.array([1.0, 1.0, 1.0])
-    cast_packets(0, 0, 0, 8, e3, e3, e1, e1, np.zeros(3), *box, FAR_F32, np.zeros((1, 3), np.int32),
+    cast_packets(0, 0, 0, width, e3, e3, e1, e1, np.zeros(3), *box, FAR_F32, np.zeros((1, 3), np.int32),
                  np.zeros((3, 3)), np.zeros(3), np.zeros(5, np.int64), np.zeros(0, np.int32), np.zeros(0, np.int32),
-                 1.0, False, *_packet_scratch(8), e1, np.empty(0, np.int64), e3,
+                 1.0, False, *_block_scratch(width), e1, np.empty(0, np.int64), e3,
                  np.empty((0, 3)), np.empty(0, np.bool_))
 
 
@@ -243,16 +269,22 @@ class EmbreeCaster(RayCaster):
         self.build_quality = build_quality
         super().__init__(vertices_local, faces, origin_body_m, **kwargs)
 
-    def _load(self) -> None:
+    @staticmethod
+    def _new_device(*, robust: bool = True):
+        """A new embreex device and empty scene, and their C handles (None if unreachable)."""
         try:
             from embreex import rtcore as rtc
             from embreex import rtcore_scene
-            from embreex.mesh_construction import TriangleMesh
         except ImportError as exc:  # pragma: no cover - dependency is installed
             raise ImportError("backend 'embree' needs the embreex package") from exc
-        self._device = rtc.EmbreeDevice()
-        self._scene = rtcore_scene.EmbreeScene(device=self._device, robust=self.robust)
-        handles = _scene_handles(self._scene, self._device)
+        device = rtc.EmbreeDevice()
+        scene = rtcore_scene.EmbreeScene(device=device, robust=robust)
+        return device, scene, _scene_handles(scene, device)
+
+    def _load(self) -> None:
+        from embreex.mesh_construction import TriangleMesh
+
+        self._device, self._scene, handles = self._new_device(robust=self.robust)
         self._route = _packet_route(handles[1]) if (self.packets and handles) else None
         self.packets = self._route is not None
         self._kernel_checks_rays = self.packets
@@ -296,7 +328,7 @@ class EmbreeCaster(RayCaster):
         width, fn = self._route
         bad = cast_packets(fn, self._scene_ptr, self._qargs.ctypes.data, width, o, d, t_min, t_max,
                            self.origin_body_m, self._lo, self._hi, FAR_F32, self.faces, *self._refine,
-                           self._extent_m, self.backface_miss, *_packet_scratch(width), *out)
+                           self._extent_m, self.backface_miss, *_block_scratch(width), *out)
         if bad >= 0:
             raise _BadRay(f"ray {bad} of the piece is not finite or has a zero direction")
         return None
