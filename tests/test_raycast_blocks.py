@@ -134,10 +134,14 @@ def test_scalar_and_per_ray_limits_agree():
 
 
 def _asm(kernel, *args) -> str:
-    """Machine code of an uncached copy of a block loop, compiled as cast_packets compiles it."""
+    """Machine code of an uncached copy of a block loop, compiled as cast_packets compiles it:
+    the kernel's own function only (the module also holds the functions it calls)."""
     fn = njit(nogil=True, error_model="numpy")(kernel.py_func)
     fn(*args)
-    return fn.inspect_asm(fn.signatures[0])
+    asm = fn.inspect_asm(fn.signatures[0])
+    name = fn.overloads[fn.signatures[0]].fndesc.mangled_name
+    start = asm.index(f"\n{name}:")
+    return asm[start:asm.index(".Lfunc_end", start)]
 
 
 @pytest.mark.parametrize("width", [4, 8, 16])
@@ -145,19 +149,19 @@ def test_block_loops_are_vectorised(width):
     """The speed of the packet route rests on LLVM vectorising these loops (packed float64
     division and square root, ``divpd`` / ``sqrtpd`` in SSE2, AVX or AVX-512 form); a branch, an
     aliasing store or a run-time packet offset added to them would silently make them scalar
-    again."""
+    again. The ray preparation is written out in the piece loop (``cast``), whose only divisions
+    and square roots are its own."""
     from sim.raycast import _packets
-    from sim.raycast.embree_caster import _packet_scratch
+    from sim.raycast.embree_caster import _block_scratch
 
-    B = _packets._BLOCK
-    L, C = np.zeros(_packets._ROWS * B), np.zeros(B, np.float32)
-    rh_f, _, _ = _packet_scratch(width, _packets.BLOCK_PACKETS[width])
-    o = np.zeros(12)
-    box = np.zeros(3), -np.ones(3), np.ones(3)
-    kernels = _packets._block_kernels(width)
+    c = make_caster(*_terrain(16)[:3])
+    L = np.zeros(_packets._ROWS * _packets._BLOCK)
+    e3, e1 = np.zeros((0, 3)), np.zeros(0)
+    box = c.origin_body_m, c._lo, c._hi
+    cast = (0, 0, 0, e3, e3, e1, e1, *box, 1e37, c.faces, *c._refine, 1.0, False, *_block_scratch(width), e1,
+            np.zeros(0, np.int64), e3, e3, np.zeros(0, np.bool_))
     for name, asm, ops in [
-            ("prepare", _asm(kernels.prepare, o, o, np.zeros(1), np.ones(1), 0, 0, *box, 1e37, L, C, rh_f, width),
-             ("divpd", "sqrtpd")),
+            ("cast", _asm(_packets._block_kernels(width).cast, *cast), ("divpd", "sqrtpd")),
             ("_face_geometry", _asm(_packets._face_geometry, L, 0, 1.0), ("sqrtpd",)),
             ("_hit_outputs", _asm(_packets._hit_outputs, L, 0, 0.0, 0.0, 0.0, 1.0, False), ("divpd",))]:
         for op in ops:

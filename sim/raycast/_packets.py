@@ -4,7 +4,7 @@ float64 cast of :class:`sim.raycast.EmbreeCaster` around them (:func:`cast_packe
 :func:`cast_packets` takes the rays of a piece in blocks of ``_BLOCK`` rays held as
 structure-of-arrays rows of scratch arrays whose row stride is a compile-time constant, and
 the ``_BLOCK / width`` ray packets of a block side by side. The float64 loops over a block
-(normalise, clip and round straight into the packets' fields, ``prepare`` of
+(normalise, clip and round straight into the packets' fields, in the loop of
 :func:`_block_kernels`; the hit facet's normal and the "far inside its triangle" test,
 :func:`_face_geometry`; the range on the facet's plane, normal and hit point,
 :func:`_hit_outputs`) are then plain loops over contiguous rows that LLVM vectorises (AVX2 /
@@ -218,83 +218,14 @@ def _block_kernels(width: int):
     Returns
     -------
     types.SimpleNamespace
-        ``prepare``, ``packet_mask``, ``read_hits`` and ``cast`` (the whole piece), compiled on
-        first use (cached on disk per width).
+        ``packet_mask``, ``read_hits`` and ``cast`` (the whole piece), compiled on first use
+        (cached on disk per width).
     """
     w = int(width)
     n_pk, pw = _BLOCK // w, _PACKET_WORDS * w
     # word offsets of the packet fields the loops write or read (see packet_layout)
     f_ox, f_oy, f_oz, f_dx, f_dy, f_dz, f_tfar = 0, w, 2 * w, 4 * w, 5 * w, 6 * w, 8 * w
     f_u, f_v, f_prim, f_geom = 15 * w, 16 * w, 17 * w, 18 * w
-
-    @njit(nogil=True, cache=True, error_model="numpy", inline="always")
-    def prepare(o, d, t_min, t_max, i0, m, origin, lo, hi, far_f32, L, C, rh_f, lanes):  # pragma: no cover - compiled
-        """Normalise, clip and round rays ``i0 .. i0 + m - 1`` into the block's packets (as
-        :func:`~sim.raycast._kernels.prepare_rays`).
-
-        ``o`` and ``d`` are the flat (3 n,) views of the origins and directions (indexed without
-        the wrap-around of negative indices). ``t_min`` and ``t_max`` have one element per ray of
-        the piece, or one for all. Lanes ``m ..`` of a last block get inactive rays. Returns the
-        number of rays with a non-finite origin or direction or a zero direction (the caller then
-        stops, nothing of the block cast). ``C[k]`` is the packet class of ray ``k``: -1 inactive
-        (``tfar < 0``), else its direction octant, plus 8 if a direction component is below
-        ``_COHERENT_MIN_COMPONENT`` in magnitude (see :func:`_fill_packet`).
-        """
-        B = _BLOCK
-        one_min, one_max = t_min.shape[0] == 1, t_max.shape[0] == 1
-        for k in range(m):  # in: a transpose to rows (few base pointers for the loop below)
-            i = np.uint64(i0 + k)
-            j = np.uint64(3) * i
-            L[_BX * B + k], L[_BY * B + k], L[_BZ * B + k] = o[j], o[j + np.uint64(1)], o[j + np.uint64(2)]
-            L[_DX * B + k], L[_DY * B + k], L[_DZ * B + k] = d[j], d[j + np.uint64(1)], d[j + np.uint64(2)]
-            L[_TMIN * B + k] = t_min[0] if one_min else t_min[i]
-            L[_TMAX * B + k] = t_max[0] if one_max else t_max[i]
-        for k in range(m, B):  # beyond the last ray: a ray at the mesh origin, empty limits
-            L[_BX * B + k], L[_BY * B + k], L[_BZ * B + k] = origin[0], origin[1], origin[2]
-            L[_DX * B + k], L[_DY * B + k], L[_DZ * B + k] = 0.0, 0.0, 1.0
-            L[_TMIN * B + k], L[_TMAX * B + k] = 0.0, -1.0
-        ox0, oy0, oz0 = origin[0], origin[1], origin[2]
-        lox, loy, loz, hix, hiy, hiz = lo[0], lo[1], lo[2], hi[0], hi[1], hi[2]
-        bad = 0
-        for p in range(n_pk):
-            for lane in range(lanes):
-                k = p * w + lane
-                q = p * pw + lane
-                bx, by, bz = L[_BX * B + k], L[_BY * B + k], L[_BZ * B + k]
-                dx, dy, dz = L[_DX * B + k], L[_DY * B + k], L[_DZ * B + k]
-                finite = ((abs(bx) <= _FMAX) & (abs(by) <= _FMAX) & (abs(bz) <= _FMAX)
-                          & (abs(dx) <= _FMAX) & (abs(dy) <= _FMAX) & (abs(dz) <= _FMAX))
-                norm = math.sqrt(dx * dx + dy * dy + dz * dz)
-                bad += np.int64((norm == 0.0) | (not finite))
-                dx, dy, dz = dx / norm, dy / norm, dz / norm
-                ox, oy, oz = bx - ox0, by - oy0, bz - oz0
-                # the slab test of prepare_rays, axis by axis
-                t_in, t_out = -math.inf, math.inf
-                inv = 1.0 / (dx if dx != 0.0 else 1e-300)
-                t1, t2 = (lox - ox) * inv, (hix - ox) * inv
-                t_in, t_out = max(t_in, min(t1, t2)), min(t_out, max(t1, t2))
-                inv = 1.0 / (dy if dy != 0.0 else 1e-300)
-                t1, t2 = (loy - oy) * inv, (hiy - oy) * inv
-                t_in, t_out = max(t_in, min(t1, t2)), min(t_out, max(t1, t2))
-                inv = 1.0 / (dz if dz != 0.0 else 1e-300)
-                t1, t2 = (loz - oz) * inv, (hiz - oz) * inv
-                t_in, t_out = max(t_in, min(t1, t2)), min(t_out, max(t1, t2))
-                start = max(L[_TMIN * B + k], t_in)
-                stop = min(L[_TMAX * B + k], t_out)
-                ok = start <= stop
-                L[_DX * B + k], L[_DY * B + k], L[_DZ * B + k] = dx, dy, dz
-                L[_TS * B + k] = start
-                L[_BAD * B + k] = 1.0 if (norm == 0.0) | (not finite) else 0.0
-                tfar = min((stop - start) * (1.0 + 1e-5) + 1e-2, far_f32) if ok else -1.0
-                rh_f[q + f_ox] = np.float32(ox + start * dx if ok else ox)
-                rh_f[q + f_oy] = np.float32(oy + start * dy if ok else oy)
-                rh_f[q + f_oz] = np.float32(oz + start * dz if ok else oz)
-                fx, fy, fz, ft = np.float32(dx), np.float32(dy), np.float32(dz), np.float32(tfar)
-                rh_f[q + f_dx], rh_f[q + f_dy], rh_f[q + f_dz], rh_f[q + f_tfar] = fx, fy, fz, ft
-                code = np.float32((fx < 0.0) + 2 * (fy < 0.0) + 4 * (fz < 0.0)
-                                  + 8 * (min(abs(fx), abs(fy), abs(fz)) < _COHERENT_MIN_COMPONENT))
-                C[k] = code if ft >= 0.0 else np.float32(-1.0)
-        return bad
 
     @njit(nogil=True, cache=True, error_model="numpy")
     def packet_mask(C, p, rh_u, valid):  # pragma: no cover - compiled
@@ -338,6 +269,9 @@ def _block_kernels(width: int):
         walk = grid[4] != 0
         lanes = rh_u.shape[0] // (n_pk * _PACKET_WORDS)  # = w, as a run-time value
         rx, ry, rz = ref_origin[0], ref_origin[1], ref_origin[2]
+        one_min, one_max = t_min.shape[0] == 1, t_max.shape[0] == 1
+        ox0, oy0, oz0 = origin[0], origin[1], origin[2]
+        lox, loy, loz, hix, hiy, hiz = lo[0], lo[1], lo[2], hi[0], hi[1], hi[2]
         rh_addr, v_addr = rh_f.ctypes.data, valid.ctypes.data
         L = np.empty(_ROWS * B)
         C = np.empty(B, np.float32)
@@ -352,7 +286,64 @@ def _block_kernels(width: int):
         normal_flat, point_flat = normal_out.reshape(-1), point_out.reshape(-1)
         for b0 in range(0, n, B):
             m = min(n - b0, B)
-            if prepare(o_flat, d_flat, t_min, t_max, b0, m, origin, lo, hi, far_f32, L, C, rh_f, lanes):
+            # Normalise, clip and round the block's rays into its packets (as prepare_rays; written
+            # out here: as a function, called or inlined by numba, it cost ~1-2 ns per ray in
+            # argument passing or reference counting). Lanes m .. of a last block get inactive
+            # rays. C[k] is the packet class of ray k: -1 inactive (tfar < 0), else its direction
+            # octant, plus 8 if a direction component is below _COHERENT_MIN_COMPONENT in
+            # magnitude (see _fill_packet).
+            for k in range(m):  # in: a transpose to rows (few base pointers for the loop below)
+                i = np.uint64(b0 + k)
+                j = np.uint64(3) * i
+                j1, j2 = j + np.uint64(1), j + np.uint64(2)
+                L[_BX * B + k], L[_BY * B + k], L[_BZ * B + k] = o_flat[j], o_flat[j1], o_flat[j2]
+                L[_DX * B + k], L[_DY * B + k], L[_DZ * B + k] = d_flat[j], d_flat[j1], d_flat[j2]
+                L[_TMIN * B + k] = t_min[0] if one_min else t_min[i]
+                L[_TMAX * B + k] = t_max[0] if one_max else t_max[i]
+            for k in range(m, B):  # beyond the last ray: a ray at the mesh origin, empty limits
+                L[_BX * B + k], L[_BY * B + k], L[_BZ * B + k] = origin[0], origin[1], origin[2]
+                L[_DX * B + k], L[_DY * B + k], L[_DZ * B + k] = 0.0, 0.0, 1.0
+                L[_TMIN * B + k], L[_TMAX * B + k] = 0.0, -1.0
+            bad = 0
+            for p in range(n_pk):
+                for lane in range(lanes):
+                    k = p * w + lane
+                    q = p * pw + lane
+                    bx, by, bz = L[_BX * B + k], L[_BY * B + k], L[_BZ * B + k]
+                    dx, dy, dz = L[_DX * B + k], L[_DY * B + k], L[_DZ * B + k]
+                    finite = ((abs(bx) <= _FMAX) & (abs(by) <= _FMAX) & (abs(bz) <= _FMAX)
+                              & (abs(dx) <= _FMAX) & (abs(dy) <= _FMAX) & (abs(dz) <= _FMAX))
+                    norm = math.sqrt(dx * dx + dy * dy + dz * dz)
+                    bad += np.int64((norm == 0.0) | (not finite))
+                    dx, dy, dz = dx / norm, dy / norm, dz / norm
+                    ox, oy, oz = bx - ox0, by - oy0, bz - oz0
+                    # the slab test of prepare_rays, axis by axis
+                    t_in, t_out = -math.inf, math.inf
+                    inv = 1.0 / (dx if dx != 0.0 else 1e-300)
+                    t1, t2 = (lox - ox) * inv, (hix - ox) * inv
+                    t_in, t_out = max(t_in, min(t1, t2)), min(t_out, max(t1, t2))
+                    inv = 1.0 / (dy if dy != 0.0 else 1e-300)
+                    t1, t2 = (loy - oy) * inv, (hiy - oy) * inv
+                    t_in, t_out = max(t_in, min(t1, t2)), min(t_out, max(t1, t2))
+                    inv = 1.0 / (dz if dz != 0.0 else 1e-300)
+                    t1, t2 = (loz - oz) * inv, (hiz - oz) * inv
+                    t_in, t_out = max(t_in, min(t1, t2)), min(t_out, max(t1, t2))
+                    start = max(L[_TMIN * B + k], t_in)
+                    stop = min(L[_TMAX * B + k], t_out)
+                    ok = start <= stop
+                    L[_DX * B + k], L[_DY * B + k], L[_DZ * B + k] = dx, dy, dz
+                    L[_TS * B + k] = start
+                    L[_BAD * B + k] = 1.0 if (norm == 0.0) | (not finite) else 0.0
+                    tfar = min((stop - start) * (1.0 + 1e-5) + 1e-2, far_f32) if ok else -1.0
+                    rh_f[q + f_ox] = np.float32(ox + start * dx if ok else ox)
+                    rh_f[q + f_oy] = np.float32(oy + start * dy if ok else oy)
+                    rh_f[q + f_oz] = np.float32(oz + start * dz if ok else oz)
+                    fx, fy, fz, ft = np.float32(dx), np.float32(dy), np.float32(dz), np.float32(tfar)
+                    rh_f[q + f_dx], rh_f[q + f_dy], rh_f[q + f_dz], rh_f[q + f_tfar] = fx, fy, fz, ft
+                    code = np.float32((fx < 0.0) + 2 * (fy < 0.0) + 4 * (fz < 0.0)
+                                      + 8 * (min(abs(fx), abs(fy), abs(fz)) < _COHERENT_MIN_COMPONENT))
+                    C[k] = code if ft >= 0.0 else np.float32(-1.0)
+            if bad:  # a non-finite origin or direction or a zero direction: stop, nothing of the block cast
                 for k in range(m):
                     if L[_BAD * B + k] != 0.0:
                         return b0 + k
@@ -394,7 +385,7 @@ def _block_kernels(width: int):
                 point_flat[j], point_flat[j1], point_flat[j2] = L[_RPX * B + k], L[_RPY * B + k], L[_RPZ * B + k]
         return -1
 
-    return SimpleNamespace(prepare=prepare, packet_mask=packet_mask, read_hits=read_hits, cast=cast)
+    return SimpleNamespace(packet_mask=packet_mask, read_hits=read_hits, cast=cast)
 
 
 @njit(nogil=True, cache=True, error_model="numpy")
