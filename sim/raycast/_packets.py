@@ -30,8 +30,8 @@ References
 
 from __future__ import annotations
 
-import functools
 import math
+import threading
 from types import SimpleNamespace
 
 import numpy as np
@@ -207,8 +207,22 @@ def intersect_packets(fn, scene, qargs, width, org32, dir32, tfar32, rh_f, rh_u,
 # _BLOCK // w ray packets, one after the other (packet p holds rays p w .. p w + w - 1).
 
 
-@functools.cache
-def _block_kernels(width: int):
+def _block_kernels(width: int) -> SimpleNamespace:
+    """The compiled loops of :func:`cast_packets` for packets of ``width`` rays (made once per
+    process and width, under a lock: threads casting at once must share one set of dispatchers;
+    with two sets made and loaded from the disk cache at once, a two-thread test segfaulted)."""
+    with _KERNELS_LOCK:
+        kernels = _KERNELS.get(width)
+        if kernels is None:
+            kernels = _KERNELS[width] = _make_block_kernels(int(width))
+    return kernels
+
+
+_KERNELS: dict[int, SimpleNamespace] = {}
+_KERNELS_LOCK = threading.Lock()
+
+
+def _make_block_kernels(width: int) -> SimpleNamespace:
     """The loops of :func:`cast_packets` that touch the ray packets, for packets of ``width``
     rays. Every field offset is a compile-time constant here, so LLVM can prove that the
     stores of a loop over the lanes of a packet do not overlap and vectorises it (with

@@ -68,6 +68,40 @@ if hasattr(os, "register_at_fork"):
     os.register_at_fork(after_in_child=_forget_pools)
 
 
+def _run_pieces(run, pieces: list, k: int) -> None:
+    """Call ``run(piece)`` for every piece, on the calling thread and ``k - 1`` threads of the
+    pool, each taking the next piece not yet taken until none is left.
+
+    The calling thread works instead of waiting: k threads on k cores, and no thread woken per
+    finished piece (with the caller waiting on one future per piece, its wake-ups cost ~0.2 ms
+    of CPU per piece in cache refills and switches, 2 % of a 1 M-ray cast at 2 threads). After
+    the first error no new piece is taken; the first error is raised once all threads stopped.
+    """
+    lock = threading.Lock()
+    todo = iter(pieces)
+    failed = []
+
+    def work() -> None:
+        while True:
+            with lock:
+                s = None if failed else next(todo, None)
+            if s is None:
+                return
+            try:
+                run(s)
+            except BaseException as exc:
+                with lock:
+                    failed.append(exc)
+                return
+
+    helpers = [thread_pool(k).submit(work) for _ in range(min(k, len(pieces)) - 1)]
+    work()
+    for f in helpers:
+        f.result()
+    if failed:
+        raise failed[0]
+
+
 @dataclass(frozen=True)
 class RayHits:
     """First hits of a batch of rays.
@@ -489,7 +523,7 @@ class RayCaster(abc.ABC):
                 for s in pieces:
                     run(s)
             else:
-                list(thread_pool(k).map(run, pieces))
+                _run_pieces(run, pieces, k)
         except _BadRay:
             check_rays(o, d, max_range_m=max_range_m, min_range_m=min_range_m)  # names a non-finite value
             raise ValueError("dirs_body must be non-zero vectors") from None
