@@ -117,3 +117,42 @@ def test_simulation_independent_of_threads(tiled):
     for other in runs[1:]:
         for k, col in runs[0].items():
             assert np.array_equal(col, other[k], equal_nan=True), k
+
+
+def test_pieces_run_once_each_on_the_caller_and_the_pool():
+    import threading
+    import time
+
+    from sim.raycast.base import _run_pieces
+
+    seen, lock = [], threading.Lock()
+
+    def run(s):
+        with lock:
+            seen.append((s, threading.current_thread().name))
+        time.sleep(0.001)  # as a compiled piece does, let the other threads run
+
+    pieces = list(range(40))
+    _run_pieces(run, pieces, 2)
+    assert sorted(s for s, _ in seen) == pieces
+    assert threading.current_thread().name in {t for _, t in seen}  # the caller works too
+
+
+def test_a_failing_piece_stops_the_others_and_is_raised():
+    import threading
+    import time
+
+    from sim.raycast.base import _run_pieces
+
+    started, lock = [], threading.Lock()
+
+    def run(s):
+        with lock:
+            started.append(s)
+        if s == 3:
+            raise RuntimeError("piece 3 failed")
+        time.sleep(0.002)
+
+    with pytest.raises(RuntimeError, match="piece 3 failed"):
+        _run_pieces(run, list(range(200)), 2)
+    assert 3 in started and len(started) < 20  # no new piece after the failure
