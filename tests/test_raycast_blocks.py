@@ -152,13 +152,13 @@ def test_block_loops_are_vectorised(width):
     again. The ray preparation is written out in the piece loop (``cast``), whose only divisions
     and square roots are its own."""
     from sim.raycast import _packets
-    from sim.raycast.embree_caster import _block_scratch
+    from sim.raycast._packets import block_scratch
 
     c = make_caster(*_terrain(16)[:3])
     L = np.zeros(_packets._ROWS * _packets._BLOCK)
     e3, e1 = np.zeros((0, 3)), np.zeros(0)
     box = c.origin_body_m, c._lo, c._hi
-    cast = (0, 0, 0, e3, e3, e1, e1, *box, 1e37, c.faces, *c._refine, 1.0, False, *_block_scratch(width), e1,
+    cast = (0, 0, 0, e3, e3, e1, e1, *box, 1e37, c.faces, *c._refine, 1.0, False, *block_scratch(width), e1,
             np.zeros(0, np.int64), e3, e3, np.zeros(0, np.bool_))
     for name, asm, ops in [
             ("cast", _asm(_packets._block_kernels(width).cast, *cast), ("divpd", "sqrtpd")),

@@ -41,7 +41,7 @@ from numba.extending import intrinsic
 
 from sim.raycast._kernels import _crossed_face, facet
 
-__all__ = ["BLOCK_PACKETS", "cast_packets", "intersect_packets", "packet_layout"]
+__all__ = ["BLOCK_PACKETS", "block_scratch", "cast_packets", "intersect_packets", "packet_layout"]
 
 _INVALID_ID = 0xFFFFFFFF
 #: Bytes from the coherent to the incoherent ``RTCIntersectArguments`` in the query buffer.
@@ -275,8 +275,8 @@ def _make_block_kernels(width: int) -> SimpleNamespace:
 
     @njit(nogil=True, cache=True, error_model="numpy")
     def cast(fn, scene, qargs, o, d, t_min, t_max, origin, lo, hi, far_f32, faces, verts, ref_origin, grid,
-             face_slot, slot_face, extent_m, backface_miss, rh_f, rh_u, valid, range_out, prim_out, normal_out,
-             point_out, hit_out):  # pragma: no cover - compiled
+             face_slot, slot_face, extent_m, backface_miss, L, C, P, rh_f, rh_u, valid, range_out, prim_out,
+             normal_out, point_out, hit_out):  # pragma: no cover - compiled
         """:func:`cast_packets` for packets of ``width`` rays."""
         n = o.shape[0]
         B = _BLOCK
@@ -287,9 +287,6 @@ def _make_block_kernels(width: int) -> SimpleNamespace:
         ox0, oy0, oz0 = origin[0], origin[1], origin[2]
         lox, loy, loz, hix, hiy, hiz = lo[0], lo[1], lo[2], hi[0], hi[1], hi[2]
         rh_addr, v_addr = rh_f.ctypes.data, valid.ctypes.data
-        L = np.empty(_ROWS * B)
-        C = np.empty(B, np.float32)
-        P = np.empty(B, np.int64)
         for p in range(n_pk):  # the fields no loop below writes
             _fill_packet_common(rh_u[p * pw:(p + 1) * pw], w, 9 * w, 10 * w, 11 * w, 17 * w, 18 * w, 19 * w)
             for j in range(w):
@@ -471,9 +468,43 @@ def _gather_faces(L, P, m, faces, verts):  # pragma: no cover - compiled
         L[_V2X * B + k], L[_V2Y * B + k], L[_V2Z * B + k] = verts[c], verts[c + u1], verts[c + u2]
 
 
+#: Byte offset of the ray packets in the block scratch, from the start of its float64 rows
+#: (mod 4096: where the packets' stores and the rows' loads do not alias in the low 12 address
+#: bits, the "4K aliasing" that stalls loads behind unrelated stores; measured, see
+#: :func:`block_scratch`).
+_PACKETS_AT = 16384 + 1536
+
+
+def block_scratch(width: int) -> tuple:
+    """The scratch of :func:`cast_packets` for one thread: the float64 rows ``L``, the packet
+    classes ``C``, the hit triangles ``P``, the ray packets of a block (float32 and uint32 views)
+    and their lane masks, all in one buffer at fixed offsets from a 4096-byte boundary (so
+    that the speed does not depend on where the allocator puts them).
+
+    Returns
+    -------
+    tuple
+        ``(L, C, P, rh_f, rh_u, valid)``: (_ROWS * _BLOCK,) float64, (_BLOCK,) float32,
+        (_BLOCK,) int64, (BLOCK_PACKETS[width] * packet_layout(width)["words"],) float32 and
+        uint32, (_BLOCK,) int32; the packets and masks aligned to 64 bytes.
+    """
+    n_l, n_pk = 8 * _ROWS * _BLOCK, 4 * _PACKET_WORDS * width * BLOCK_PACKETS[width]
+    at_p = _PACKETS_AT
+    at_c, at_v, at_hit = n_l, n_l + 4 * _BLOCK, n_l + 8 * _BLOCK
+    assert at_hit + 8 * _BLOCK <= at_p  # P after the masks, before the packets
+    raw = np.zeros(at_p + n_pk + 2 * 4096, np.uint8)
+    buf = raw[(-raw.ctypes.data) % 4096:]
+    L = buf[:n_l].view(np.float64)
+    C = buf[at_c:at_c + 4 * _BLOCK].view(np.float32)
+    valid = buf[at_v:at_v + 4 * _BLOCK].view(np.int32)
+    P = buf[at_hit:at_hit + 8 * _BLOCK].view(np.int64)
+    pk = buf[at_p:at_p + n_pk]
+    return L, C, P, pk.view(np.float32), pk.view(np.uint32), valid
+
+
 def cast_packets(fn, scene, qargs, width, o, d, t_min, t_max, origin, lo, hi, far_f32, faces, verts, ref_origin,
-                 grid, face_slot, slot_face, extent_m, backface_miss, rh_f, rh_u, valid, range_out, prim_out,
-                 normal_out, point_out, hit_out):
+                 grid, face_slot, slot_face, extent_m, backface_miss, scratch, range_out, prim_out, normal_out,
+                 point_out, hit_out):
     """The whole float64 cast of one piece of rays, ``width`` rays per Embree packet call.
 
     Parameters
@@ -495,10 +526,8 @@ def cast_packets(fn, scene, qargs, width, o, d, t_min, t_max, origin, lo, hi, fa
         As :func:`sim.raycast._kernels.prepare_rays`.
     faces, verts, ref_origin, grid, face_slot, slot_face, extent_m, backface_miss
         As :func:`sim.raycast._kernels.refine_hits`.
-    rh_f, rh_u : (BLOCK_PACKETS[width] * packet_layout(width)["words"],) float32 and uint32
-        views of one buffer aligned to 64 bytes: the ray packets of a block, one after the other.
-    valid : (BLOCK_PACKETS[width] * width,) int32, aligned to 64 bytes
-        Their lane masks (-1 active, 0 inactive).
+    scratch : tuple
+        The block scratch of :func:`block_scratch` (one per thread).
     range_out, prim_out, normal_out, point_out
         As :func:`sim.raycast._kernels.refine_hits`, (n,) and (n, 3).
     hit_out : (n,) bool, out
@@ -511,5 +540,5 @@ def cast_packets(fn, scene, qargs, width, o, d, t_min, t_max, origin, lo, hi, fa
         (nothing cast from its block on), or -1.
     """
     return _block_kernels(width).cast(fn, scene, qargs, o, d, t_min, t_max, origin, lo, hi, far_f32, faces, verts,
-                                      ref_origin, grid, face_slot, slot_face, extent_m, backface_miss, rh_f, rh_u,
-                                      valid, range_out, prim_out, normal_out, point_out, hit_out)
+                                      ref_origin, grid, face_slot, slot_face, extent_m, backface_miss, *scratch,
+                                      range_out, prim_out, normal_out, point_out, hit_out)

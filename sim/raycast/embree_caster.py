@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import ctypes
 import os
+import threading
 
 import numpy as np
 
@@ -184,20 +185,27 @@ def _aligned(nbytes: int, align: int = 64) -> np.ndarray:
     return raw[off:off + nbytes]
 
 
-def _packet_scratch(width: int, n_packets: int = 1):
-    """Per-call buffers of :mod:`sim.raycast._packets`: ``n_packets`` ray packets side by side
-    (float32 and uint32 views) and their lane masks."""
+def _packet_scratch(width: int):
+    """Per-call buffers of :func:`sim.raycast._packets.intersect_packets`: the ray packet
+    (float32 and uint32 views) and the lane mask."""
     from sim.raycast._packets import packet_layout
 
-    buf = _aligned(4 * packet_layout(width)["words"] * n_packets)
-    return buf.view(np.float32), buf.view(np.uint32), _aligned(4 * width * n_packets).view(np.int32)
+    buf = _aligned(4 * packet_layout(width)["words"])
+    return buf.view(np.float32), buf.view(np.uint32), _aligned(4 * width).view(np.int32)
 
 
-def _block_scratch(width: int):
-    """The packet buffers of :func:`sim.raycast._packets.cast_packets`: one block's packets."""
-    from sim.raycast._packets import BLOCK_PACKETS
+_THREAD_SCRATCH = threading.local()
 
-    return _packet_scratch(width, BLOCK_PACKETS[width])
+
+def _block_scratch(width: int) -> tuple:
+    """This thread's scratch of :func:`sim.raycast._packets.cast_packets` (made once per thread
+    and packet width; a thread casts one piece at a time)."""
+    from sim.raycast._packets import block_scratch
+
+    cache = _THREAD_SCRATCH.__dict__.setdefault("by_width", {})
+    if width not in cache:
+        cache[width] = block_scratch(width)
+    return cache[width]
 
 
 def warm_up_packets() -> None:
@@ -215,7 +223,7 @@ def warm_up_packets() -> None:
     box = np.array([-1.0, -1.0, -1.0]), np.array([1.0, 1.0, 1.0])
     cast_packets(0, 0, 0, width, e3, e3, e1, e1, np.zeros(3), *box, FAR_F32, np.zeros((1, 3), np.int32),
                  np.zeros((3, 3)), np.zeros(3), np.zeros(5, np.int64), np.zeros(0, np.int32), np.zeros(0, np.int32),
-                 1.0, False, *_block_scratch(width), e1, np.empty(0, np.int64), e3,
+                 1.0, False, _block_scratch(width), e1, np.empty(0, np.int64), e3,
                  np.empty((0, 3)), np.empty(0, np.bool_))
 
 
@@ -328,7 +336,7 @@ class EmbreeCaster(RayCaster):
         width, fn = self._route
         bad = cast_packets(fn, self._scene_ptr, self._qargs.ctypes.data, width, o, d, t_min, t_max,
                            self.origin_body_m, self._lo, self._hi, FAR_F32, self.faces, *self._refine,
-                           self._extent_m, self.backface_miss, *_block_scratch(width), *out)
+                           self._extent_m, self.backface_miss, _block_scratch(width), *out)
         if bad >= 0:
             raise _BadRay(f"ray {bad} of the piece is not finite or has a zero direction")
         return None
