@@ -25,10 +25,10 @@ BACKENDS = ("embree", "open3d")
 DEFAULT_CHUNK_RAYS = 1 << 15
 
 #: Rays per piece of the Embree packet route (:mod:`sim.raycast._packets`), whose block loops
-#: need no per-piece temporaries: fewer, larger pieces cost ~5 % less CPU per ray with two
-#: threads (thread hand-overs, per-call set-up), and 8 pieces of a 1 M-ray batch still balance
-#: two threads.
-PACKET_CHUNK_RAYS = 1 << 17
+#: need no per-piece temporaries: fewer, larger pieces cost less CPU per ray with two threads
+#: (~5 % from 32 768 to 131 072 rays, ~1-2 % more to 262 144), and the 4 pieces of a 1 M-ray
+#: batch still balance two threads.
+PACKET_CHUNK_RAYS = 1 << 18
 
 #: Below this many rays per thread, threads cost more than they save.
 MIN_RAYS_PER_THREAD = 8192
