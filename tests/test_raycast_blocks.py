@@ -161,7 +161,7 @@ def test_block_loops_are_vectorised(width):
     cast = (0, 0, 0, e3, e3, e1, e1, *box, 1e37, c.faces, *c._refine, 1.0, False, *block_scratch(width), e1,
             np.zeros(0, np.int64), e3, e3, np.zeros(0, np.bool_))
     for name, asm, ops in [
-            ("cast", _asm(_packets._block_kernels(width).cast, *cast), ("divpd", "sqrtpd")),
+            ("cast", _asm(_packets._cast_kernel(width), *cast), ("divpd", "sqrtpd")),
             ("_face_geometry", _asm(_packets._face_geometry, L, 0, 1.0), ("sqrtpd",)),
             ("_hit_outputs", _asm(_packets._hit_outputs, L, 0, 0.0, 0.0, 0.0, 1.0, False), ("divpd",))]:
         for op in ops:

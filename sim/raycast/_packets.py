@@ -5,11 +5,11 @@ float64 cast of :class:`sim.raycast.EmbreeCaster` around them (:func:`cast_packe
 structure-of-arrays rows of scratch arrays whose row stride is a compile-time constant, and
 the ``_BLOCK / width`` ray packets of a block side by side. The float64 loops over a block
 (normalise, clip and round straight into the packets' fields, in the loop of
-:func:`_block_kernels`; the hit facet's normal and the "far inside its triangle" test,
+:func:`_make_cast_kernel`; the hit facet's normal and the "far inside its triangle" test,
 :func:`_face_geometry`; the range on the facet's plane, normal and hit point,
 :func:`_hit_outputs`) are then plain loops over contiguous rows that LLVM vectorises (AVX2 /
 AVX-512 ``vdivpd``, ``vsqrtpd``). The loops that touch the packets are compiled once per packet
-width (:func:`_block_kernels`), so that every field offset is a constant. Per ray and scalar
+width (:func:`_make_cast_kernel`), so that every field offset is a constant. Per ray and scalar
 stay only the gather of the hit triangle's float64 vertices, the rare walk to the triangle the
 float64 ray crosses (:func:`sim.raycast._kernels._crossed_face`), and, per packet of ``width``
 rays, the Embree call (``rtcIntersect{4,8,16}`` by raw function pointer of the libembree4 that
@@ -32,7 +32,6 @@ from __future__ import annotations
 
 import math
 import threading
-from types import SimpleNamespace
 
 import numpy as np
 from llvmlite import ir
@@ -207,71 +206,37 @@ def intersect_packets(fn, scene, qargs, width, org32, dir32, tfar32, rh_f, rh_u,
 # _BLOCK // w ray packets, one after the other (packet p holds rays p w .. p w + w - 1).
 
 
-def _block_kernels(width: int) -> SimpleNamespace:
-    """The compiled loops of :func:`cast_packets` for packets of ``width`` rays (made once per
-    process and width, under a lock: threads casting at once must share one set of dispatchers;
-    with two sets made and loaded from the disk cache at once, a two-thread test segfaulted)."""
+def _cast_kernel(width: int):
+    """The compiled piece loop of :func:`cast_packets` for packets of ``width`` rays (made once
+    per process and width, under a lock: threads casting at once must share one dispatcher; with
+    two made and loaded from the disk cache at once, a two-thread test segfaulted)."""
     with _KERNELS_LOCK:
-        kernels = _KERNELS.get(width)
-        if kernels is None:
-            kernels = _KERNELS[width] = _make_block_kernels(int(width))
-    return kernels
+        kernel = _KERNELS.get(width)
+        if kernel is None:
+            kernel = _KERNELS[width] = _make_cast_kernel(int(width))
+    return kernel
 
 
-_KERNELS: dict[int, SimpleNamespace] = {}
+_KERNELS: dict = {}
 _KERNELS_LOCK = threading.Lock()
 
 
-def _make_block_kernels(width: int) -> SimpleNamespace:
-    """The loops of :func:`cast_packets` that touch the ray packets, for packets of ``width``
-    rays. Every field offset is a compile-time constant here, so LLVM can prove that the
-    stores of a loop over the lanes of a packet do not overlap and vectorises it (with
-    run-time offsets it keeps it scalar). The lane count ``lanes`` (= ``width``) is passed as a
-    run-time value: LLVM leaves loops with a constant trip count below 16 scalar.
+def _make_cast_kernel(width: int):
+    """The piece loop of :func:`cast_packets` for packets of ``width`` rays, compiled on first
+    use (cached on disk per width).
 
-    Returns
-    -------
-    types.SimpleNamespace
-        ``packet_mask``, ``read_hits`` and ``cast`` (the whole piece), compiled on first use
-        (cached on disk per width).
+    Every packet field offset is a compile-time constant here (a closure variable), so LLVM can
+    prove that the stores of a loop over the lanes of a packet do not overlap and vectorises it
+    (with run-time offsets it keeps it scalar). The lane count ``lanes`` (= ``width``) is a
+    run-time value: LLVM leaves loops with a constant trip count below 16 scalar. The closure
+    holds numbers only: numba's disk-cache key of a closure includes its variables, and a
+    dispatcher among them differs from process to process (every run would compile again).
     """
     w = int(width)
     n_pk, pw = _BLOCK // w, _PACKET_WORDS * w
     # word offsets of the packet fields the loops write or read (see packet_layout)
     f_ox, f_oy, f_oz, f_dx, f_dy, f_dz, f_tfar = 0, w, 2 * w, 4 * w, 5 * w, 6 * w, 8 * w
     f_u, f_v, f_prim, f_geom = 15 * w, 16 * w, 17 * w, 18 * w
-
-    @njit(nogil=True, cache=True, error_model="numpy")
-    def packet_mask(C, p, rh_u, valid):  # pragma: no cover - compiled
-        """Lane mask of packet ``p`` of the block, its hit fields reset (Embree leaves them on a
-        miss). Returns the number of active lanes, negated when the packet must be traced
-        incoherently (as :func:`_fill_packet`)."""
-        n_act = 0
-        lo_code, hi_code = np.float32(99.0), np.float32(-1.0)
-        for lane in range(w):
-            code = C[p * w + lane]
-            act = code >= 0.0
-            valid[p * w + lane] = -1 if act else 0
-            rh_u[p * pw + f_prim + lane], rh_u[p * pw + f_geom + lane] = _INVALID_ID, _INVALID_ID
-            n_act += np.int64(act)
-            lo_code = min(lo_code, code if act else np.float32(99.0))
-            hi_code = max(hi_code, code)
-        return n_act if lo_code == hi_code and hi_code < 8.0 else (0 if n_act == 0 else -n_act)
-
-    @njit(nogil=True, cache=True, error_model="numpy")
-    def read_hits(m, L, P, rh_f, rh_u, valid, lanes):  # pragma: no cover - compiled
-        """Hit triangle (-1: none), keep flag, backend distance and barycentrics of the block's
-        first ``m`` rays, from its packets."""
-        B = _BLOCK
-        for p in range(n_pk):
-            for lane in range(lanes):
-                k = p * w + lane
-                q = p * pw + lane
-                hit = (k < m) & (valid[k] != 0) & (rh_u[q + f_geom] != _INVALID_ID)
-                P[k] = np.int64(np.int32(rh_u[q + f_prim])) if hit else -1
-                L[_KEEP * B + k] = 1.0 if hit else 0.0
-                L[_TBACK * B + k] = np.float64(rh_f[q + f_tfar])
-                L[_U * B + k], L[_V * B + k] = np.float64(rh_f[q + f_u]), np.float64(rh_f[q + f_v])
 
     @njit(nogil=True, cache=True, error_model="numpy")
     def cast(fn, scene, qargs, o, d, t_min, t_max, origin, lo, hi, far_f32, faces, verts, ref_origin, grid,
@@ -361,11 +326,32 @@ def _make_block_kernels(width: int) -> SimpleNamespace:
             for p in range(n_pk):  # packets: groups of w rays counted from the piece start
                 if p * w >= m:
                     break
-                active = packet_mask(C, p, rh_u, valid)
-                if active:
+                # the lane mask, the hit fields reset (Embree leaves them on a miss); trace the
+                # packet incoherently unless its active rays share a class below 8
+                n_act = 0
+                lo_code, hi_code = np.float32(99.0), np.float32(-1.0)
+                for lane in range(w):
+                    code = C[p * w + lane]
+                    act = code >= 0.0
+                    valid[p * w + lane] = -1 if act else 0
+                    rh_u[p * pw + f_prim + lane], rh_u[p * pw + f_geom + lane] = _INVALID_ID, _INVALID_ID
+                    n_act += np.int64(act)
+                    lo_code = min(lo_code, code if act else np.float32(99.0))
+                    hi_code = max(hi_code, code)
+                if n_act:
+                    coherent = lo_code == hi_code and hi_code < 8.0
                     _call_c4(fn, v_addr + 4 * p * w, scene, rh_addr + 4 * p * pw,
-                             qargs if active > 0 else qargs + _QARGS_STRIDE)
-            read_hits(m, L, P, rh_f, rh_u, valid, lanes)
+                             qargs if coherent else qargs + _QARGS_STRIDE)
+            # hit triangle (-1: none), keep flag, backend distance and barycentrics
+            for p in range(n_pk):
+                for lane in range(lanes):
+                    k = p * w + lane
+                    q = p * pw + lane
+                    hit = (k < m) & (valid[k] != 0) & (rh_u[q + f_geom] != _INVALID_ID)
+                    P[k] = np.int64(np.int32(rh_u[q + f_prim])) if hit else -1
+                    L[_KEEP * B + k] = 1.0 if hit else 0.0
+                    L[_TBACK * B + k] = np.float64(rh_f[q + f_tfar])
+                    L[_U * B + k], L[_V * B + k] = np.float64(rh_f[q + f_u]), np.float64(rh_f[q + f_v])
             _gather_faces(L, P, m, faces_flat, verts_flat)
             _face_geometry(L, m, extent_m)
             if walk:  # to the triangle the float64 ray crosses, for hits near an edge (~2 %)
@@ -396,7 +382,7 @@ def _make_block_kernels(width: int) -> SimpleNamespace:
                 point_flat[j], point_flat[j1], point_flat[j2] = L[_RPX * B + k], L[_RPY * B + k], L[_RPZ * B + k]
         return -1
 
-    return SimpleNamespace(packet_mask=packet_mask, read_hits=read_hits, cast=cast)
+    return cast
 
 
 @njit(nogil=True, cache=True, error_model="numpy")
@@ -539,6 +525,6 @@ def cast_packets(fn, scene, qargs, width, o, d, t_min, t_max, origin, lo, hi, fa
         Index of the first ray with a non-finite origin or direction or a zero direction
         (nothing cast from its block on), or -1.
     """
-    return _block_kernels(width).cast(fn, scene, qargs, o, d, t_min, t_max, origin, lo, hi, far_f32, faces, verts,
-                                      ref_origin, grid, face_slot, slot_face, extent_m, backface_miss, *scratch,
-                                      range_out, prim_out, normal_out, point_out, hit_out)
+    return _cast_kernel(width)(fn, scene, qargs, o, d, t_min, t_max, origin, lo, hi, far_f32, faces, verts, ref_origin,
+                               grid, face_slot, slot_face, extent_m, backface_miss, *scratch, range_out, prim_out,
+                               normal_out, point_out, hit_out)
