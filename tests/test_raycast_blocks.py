@@ -78,6 +78,21 @@ def test_block_loops_equal_per_ray_kernels_bit_for_bit(refined):
     _same(a.cast(o2, d2, min_range_m=50.0), b.cast(o2, d2, min_range_m=50.0))
 
 
+def test_streamed_outputs_of_large_pieces_give_the_same_bits():
+    """Pieces of >= STREAM_MIN_RAYS rays write their outputs with non-temporal stores, two rays
+    at a time (an odd last ray with plain stores): the same bits as the per-ray kernels."""
+    from sim.raycast._packets import STREAM_MIN_RAYS
+
+    dem, mesh = _dem_mesh()
+    kw = dict(backface_miss=True, refine=mesh.refinement(), n_threads=1)
+    n = STREAM_MIN_RAYS + 11
+    o, d = _dem_rays(dem, n, seed=11)
+    blocks = make_caster(mesh.vertices_local, mesh.faces, mesh.origin_body_m, chunk_rays=n + 5, **kw)
+    ref = _PerRayKernels(mesh.vertices_local, mesh.faces, mesh.origin_body_m, **kw).cast(o, d, max_range_m=9e3)
+    assert 0.5 < ref.hit.mean() < 0.99
+    _same(blocks.cast(o, d, max_range_m=9e3), ref)
+
+
 def test_block_loops_do_not_depend_on_threads_or_pieces():
     dem, mesh = _dem_mesh()
     o, d = _dem_rays(dem, 50_000, seed=9)
@@ -166,6 +181,8 @@ def test_block_loops_are_vectorised(width):
             ("_hit_outputs", _asm(_packets._hit_outputs, L, 0, 0.0, 0.0, 0.0, 1.0, False), ("divpd",))]:
         for op in ops:
             assert re.search(rf"\bv?{op}\b", asm), f"{name} has no packed {op}"
+        if name == "cast":  # the outputs of large pieces: non-temporal stores, then a fence
+            assert re.search(r"\bv?movnt", asm) and re.search(r"\b(sfence|mfence|lock)\b", asm)
 
 
 @pytest.mark.parametrize("width", [4, 8])

@@ -13,7 +13,9 @@ width (:func:`_make_cast_kernel`), so that every field offset is a constant. Per
 stay only the gather of the hit triangle's float64 vertices, the rare walk to the triangle the
 float64 ray crosses (:func:`sim.raycast._kernels._crossed_face`), and, per packet of ``width``
 rays, the Embree call (``rtcIntersect{4,8,16}`` by raw function pointer of the libembree4 that
-embreex loaded, :func:`_call_c4`; no compiled extension of our own).
+embreex loaded, :func:`_call_c4`; no compiled extension of our own). Pieces of at least
+:data:`STREAM_MIN_RAYS` rays write their outputs with non-temporal stores (:func:`_stream2`),
+which do not read each output cache line in from memory before writing it.
 
 The arithmetic is the one of :func:`sim.raycast._kernels.prepare_rays` and
 :func:`~sim.raycast._kernels.refine_hits`, operation for operation, in IEEE float64 without
@@ -31,11 +33,13 @@ References
 from __future__ import annotations
 
 import math
+import platform
 import threading
 
 import numpy as np
 from llvmlite import ir
 from numba import njit, types
+from numba.core import cgutils
 from numba.extending import intrinsic
 
 from sim.raycast._kernels import _crossed_face, facet
@@ -109,6 +113,49 @@ def _call_c4(typingctx, fn, a, b, c, d):  # pragma: no cover - compiled
         return context.get_dummy_value()
 
     return sig, codegen
+
+
+@intrinsic
+def _stream2(typingctx, addr, a, b):  # pragma: no cover - compiled
+    """Store the float64 or int64 pair ``(a, b)`` at address ``addr`` (a multiple of 16) with a
+    non-temporal store: written to memory without first reading the cache line in."""
+    if not isinstance(addr, types.Integer) or a != b or a not in (types.float64, types.int64):
+        return None
+    sig = types.void(addr, a, b)
+
+    def codegen(context, builder, signature, args):
+        vty = ir.VectorType(context.get_value_type(signature.args[1]), 2)
+        v = ir.Constant(vty, ir.Undefined)
+        v = builder.insert_element(v, args[1], ir.Constant(ir.IntType(32), 0))
+        v = builder.insert_element(v, args[2], ir.Constant(ir.IntType(32), 1))
+        st = builder.store(v, builder.inttoptr(args[0], vty.as_pointer()), align=16)
+        st.set_metadata("nontemporal", builder.module.add_metadata([ir.Constant(ir.IntType(32), 1)]))
+        return context.get_dummy_value()
+
+    return sig, codegen
+
+
+@intrinsic
+def _store_fence(typingctx):  # pragma: no cover - compiled
+    """The non-temporal stores before it are visible before any store after it: ``sfence`` on
+    x86-64 (where LLVM's ``fence`` may become a locked instruction), else a full fence."""
+    sig = types.void()
+
+    def codegen(context, builder, signature, args):
+        if platform.machine().lower() in ("x86_64", "amd64"):
+            fnty = ir.FunctionType(ir.VoidType(), [])
+            builder.call(cgutils.get_or_insert_function(builder.module, fnty, "llvm.x86.sse.sfence"), [])
+        else:
+            builder.fence("seq_cst")
+        return context.get_dummy_value()
+
+    return sig, codegen
+
+
+#: Pieces of at least this many rays stream their outputs to memory (their 65 bytes per ray
+#: would not stay in the caches anyway; smaller casts, as the pulse loop's, are read back at
+#: once and keep the plain stores).
+STREAM_MIN_RAYS = 1 << 16
 
 
 @njit(nogil=True, cache=True, error_model="numpy")
@@ -260,6 +307,9 @@ def _make_cast_kernel(width: int):
         # flat views, indexed with unsigned integers (no wrap-around of negative indices)
         o_flat, d_flat, faces_flat, verts_flat = o.reshape(-1), d.reshape(-1), faces.reshape(-1), verts.reshape(-1)
         normal_flat, point_flat = normal_out.reshape(-1), point_out.reshape(-1)
+        range_addr, prim_addr = range_out.ctypes.data, prim_out.ctypes.data
+        normal_addr, point_addr = normal_out.ctypes.data, point_out.ctypes.data
+        stream = n >= STREAM_MIN_RAYS and (range_addr | prim_addr | normal_addr | point_addr) % 16 == 0
         for b0 in range(0, n, B):
             m = min(n - b0, B)
             # Normalise, clip and round the block's rays into its packets (as prepare_rays; written
@@ -370,7 +420,25 @@ def _make_cast_kernel(width: int):
                     L[_NX * B + k], L[_NY * B + k], L[_NZ * B + k] = nx, ny, nz
                     L[_NLEN * B + k] = math.sqrt(nx * nx + ny * ny + nz * nz)
             _hit_outputs(L, m, rx, ry, rz, extent_m, backface_miss)
-            for k in range(m):
+            k_plain = 0
+            if stream:  # two rays at a time, 16-byte non-temporal stores (b0 + k even)
+                for k in range(0, m - 1, 2):
+                    i = b0 + k
+                    pa = P[k] if L[_KEEP * B + k] != 0.0 else -1
+                    pb = P[k + 1] if L[_KEEP * B + k + 1] != 0.0 else -1
+                    hit_out[i], hit_out[i + 1] = pa >= 0, pb >= 0
+                    _stream2(range_addr + 8 * i, L[_RT * B + k], L[_RT * B + k + 1])
+                    _stream2(prim_addr + 8 * i, pa, pb)
+                    a = normal_addr + 24 * i
+                    _stream2(a, L[_RNX * B + k], L[_RNY * B + k])
+                    _stream2(a + 16, L[_RNZ * B + k], L[_RNX * B + k + 1])
+                    _stream2(a + 32, L[_RNY * B + k + 1], L[_RNZ * B + k + 1])
+                    a = point_addr + 24 * i
+                    _stream2(a, L[_RPX * B + k], L[_RPY * B + k])
+                    _stream2(a + 16, L[_RPZ * B + k], L[_RPX * B + k + 1])
+                    _stream2(a + 32, L[_RPY * B + k + 1], L[_RPZ * B + k + 1])
+                k_plain = m - m % 2
+            for k in range(k_plain, m):
                 i = np.uint64(b0 + k)
                 j = np.uint64(3) * i
                 j1, j2 = j + np.uint64(1), j + np.uint64(2)
@@ -380,6 +448,8 @@ def _make_cast_kernel(width: int):
                 hit_out[i] = keep
                 normal_flat[j], normal_flat[j1], normal_flat[j2] = L[_RNX * B + k], L[_RNY * B + k], L[_RNZ * B + k]
                 point_flat[j], point_flat[j1], point_flat[j2] = L[_RPX * B + k], L[_RPY * B + k], L[_RPZ * B + k]
+        if stream:
+            _store_fence()
         return -1
 
     return cast
