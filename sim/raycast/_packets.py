@@ -65,6 +65,9 @@ _BLOCK = 48
  _V0X, _V0Y, _V0Z, _V1X, _V1Y, _V1Z, _V2X, _V2Y, _V2Z, _NX, _NY, _NZ, _NLEN, _TBACK, _U, _V, _WALK,
  _RT, _RNX, _RNY, _RNZ, _RPX, _RPY, _RPZ, _KEEP) = range(35)
 _ROWS = 35
+# unsigned offsets of the output rows (indexing without wrap-around checks)
+_U_KEEP, _U_RT, _U_RNX, _U_RNY, _U_RNZ, _U_RPX, _U_RPY, _U_RPZ = (
+    np.uint64(r * _BLOCK) for r in (_KEEP, _RT, _RNX, _RNY, _RNZ, _RPX, _RPY, _RPZ))
 #: Ray packets per block, by packet width.
 BLOCK_PACKETS = {w: _BLOCK // w for w in (4, 8, 16)}
 #: 4-byte words per lane of Embree's ``RTCRayHit{4,8,16}`` as :func:`packet_layout` allocates it
@@ -422,21 +425,22 @@ def _make_cast_kernel(width: int):
             _hit_outputs(L, m, rx, ry, rz, extent_m, backface_miss)
             k_plain = 0
             if stream:  # two rays at a time, 16-byte non-temporal stores (b0 + k even)
-                for k in range(0, m - 1, 2):
-                    i = b0 + k
-                    pa = P[k] if L[_KEEP * B + k] != 0.0 else -1
-                    pb = P[k + 1] if L[_KEEP * B + k + 1] != 0.0 else -1
-                    hit_out[i], hit_out[i + 1] = pa >= 0, pb >= 0
-                    _stream2(range_addr + 8 * i, L[_RT * B + k], L[_RT * B + k + 1])
+                for kk in range(0, m - 1, 2):
+                    k, k1 = np.uint64(kk), np.uint64(kk + 1)  # unsigned: no wrap-around checks
+                    i = np.uint64(b0 + kk)
+                    pa = P[k] if L[_U_KEEP + k] != 0.0 else -1
+                    pb = P[k1] if L[_U_KEEP + k1] != 0.0 else -1
+                    hit_out[i], hit_out[i + np.uint64(1)] = pa >= 0, pb >= 0
+                    _stream2(range_addr + 8 * i, L[_U_RT + k], L[_U_RT + k1])
                     _stream2(prim_addr + 8 * i, pa, pb)
                     a = normal_addr + 24 * i
-                    _stream2(a, L[_RNX * B + k], L[_RNY * B + k])
-                    _stream2(a + 16, L[_RNZ * B + k], L[_RNX * B + k + 1])
-                    _stream2(a + 32, L[_RNY * B + k + 1], L[_RNZ * B + k + 1])
+                    _stream2(a, L[_U_RNX + k], L[_U_RNY + k])
+                    _stream2(a + 16, L[_U_RNZ + k], L[_U_RNX + k1])
+                    _stream2(a + 32, L[_U_RNY + k1], L[_U_RNZ + k1])
                     a = point_addr + 24 * i
-                    _stream2(a, L[_RPX * B + k], L[_RPY * B + k])
-                    _stream2(a + 16, L[_RPZ * B + k], L[_RPX * B + k + 1])
-                    _stream2(a + 32, L[_RPY * B + k + 1], L[_RPZ * B + k + 1])
+                    _stream2(a, L[_U_RPX + k], L[_U_RPY + k])
+                    _stream2(a + 16, L[_U_RPZ + k], L[_U_RPX + k1])
+                    _stream2(a + 32, L[_U_RPY + k1], L[_U_RPZ + k1])
                 k_plain = m - m % 2
             for k in range(k_plain, m):
                 i = np.uint64(b0 + k)
