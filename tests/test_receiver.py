@@ -108,7 +108,7 @@ def test_fused_noisy_waveform_equals_its_definition_bit_for_bit():
     from sim import seeding
     from sim.sensor.waveform import noisy_waveform_definition
 
-    assert kern.NDTRI_ADDRESS != 0  # scipy's compiled ndtri is callable here: the kernel route is tested
+    assert kern.ndtri_is_scipys()  # the compiled ndtri is scipy's here: the kernel route is tested
     rng = np.random.default_rng(4)
     n, length = 6, 120
     taps = np.exp(-0.5 * (np.arange(-9, 10) / 3.0) ** 2)
@@ -125,7 +125,7 @@ def test_fused_noisy_waveform_equals_its_definition_bit_for_bit():
         ref = noisy_waveform_definition(seed=11, shot_id=shot, beam_id=beam, kernel=taps, s=s, v=v, noise_var=nv,
                                         n_len=n_len, saturation=sat)
         out = np.full((n, length), -1.0)
-        kern.noisy_waveform(key, shot, beam, kern.NDTRI_ADDRESS, taps, s, v, nv, n_len, sat, out)
+        kern.noisy_waveform(key, shot, beam, taps, s, v, nv, n_len, sat, out)
         assert out.tobytes() == ref.tobytes()
         inside = np.arange(length)[None, :] < n_len[:, None]
         expect = s + np.sqrt(v + nv[:, None]) * direct
@@ -135,8 +135,28 @@ def test_fused_noisy_waveform_equals_its_definition_bit_for_bit():
         assert (sat != sat) or ref.max() == sat
 
 
+def test_compiled_ndtri_is_scipys_bit_for_bit():
+    """The compiled ndtri (Cephes' algorithm) returns scipy.special.ndtri's bits on 2 M points: all
+    three branches, both tails down to 1e-300, and the uniforms the noise draws reach."""
+    from scipy.special import ndtri
+
+    rng = np.random.default_rng(12)
+    h = rng.integers(0, 2**53, 1_000_000, dtype=np.int64).astype(np.float64)
+    k = np.arange(20_000, dtype=np.float64)
+    u = np.concatenate([(h + 0.5) * 2.0**-53, (k + 0.5) * 2.0**-53, 1.0 - (k + 0.5) * 2.0**-53,
+                        np.geomspace(1e-300, 0.5, 400_000), 1.0 - np.geomspace(1e-16, 0.5, 400_000),
+                        np.linspace(0.0, 1.0, 200_001)[1:-1], [np.exp(-2.0), 1.0 - np.exp(-2.0), 0.5]])
+    out = np.empty_like(u)
+    kern.ndtri_array(u, out)
+    assert out.tobytes() == ndtri(u).tobytes()
+    edge = np.array([0.0, 1.0, -1.0, 2.0, np.nan, 5e-324])
+    kern.ndtri_array(edge, out[:6])
+    want = ndtri(edge)  # -inf, inf, NaN x 3 (the payload aside), the smallest subnormal's
+    assert np.array_equal(np.isnan(out[:6]), np.isnan(want)) and out[[0, 1, 5]].tobytes() == want[[0, 1, 5]].tobytes()
+
+
 def test_waveform_without_the_compiled_ndtri_is_the_same(monkeypatch):
-    """Where scipy's compiled ndtri cannot be called by address, the numpy definition gives the same shots."""
+    """Where the compiled ndtri is not scipy's bit for bit, the numpy definition gives the same shots."""
     rng = np.random.default_rng(8)
     rr = 9000.0 + rng.normal(0.0, 1.5, (40, 9))
     kw = dict(ray_range_m=rr, ray_signal_pe=np.full((40, 9), 30.0), background_pe_per_s=5e7,
@@ -144,7 +164,7 @@ def test_waveform_without_the_compiled_ndtri_is_the_same(monkeypatch):
               min_range_m=100.0, max_range_m=20_000.0, range_noise_m=0.3, range_bias_m=0.0, seed=5,
               keep_waveforms=True)
     a = simulate_returns(**kw)
-    monkeypatch.setattr(kern, "NDTRI_ADDRESS", 0)
+    monkeypatch.setattr(kern, "ndtri_is_scipys", lambda: False)
     b = simulate_returns(**kw)
     for name, value in vars(a).items():
         if isinstance(value, np.ndarray):

@@ -5,7 +5,7 @@ centre), by the exp-free recurrence g_{k+1} = g_k a_k, a_{k+1} = a_k q with
 a_k = exp(-(2 (k - c) + 1) / (2 s^2)) and q = exp(-1 / s^2): two multiplications per sample
 instead of an exp over a window shared by the whole chunk. Relative error of a term against
 the direct exp: below 1e-12 over a window of 10 s (measured in tests/test_receiver.py). The
-noise (counter-hashed uniforms, scipy's ``ndtri`` called by address, the colouring FIR, the
+noise (counter-hashed uniforms, Cephes' ``ndtri`` as scipy's, the colouring FIR, the
 shot-noise scaling and the clipping) is one pass per shot (:func:`noisy_waveform`), bit for bit
 the numpy definition. ``nogil`` and ``cache`` as :mod:`sim.raycast._kernels`; IEEE float64, no
 fast-math, so a shot's values do not depend on the chunk it is in.
@@ -13,69 +13,116 @@ fast-math, so a shot's values do not depend on the chunk it is in.
 
 from __future__ import annotations
 
-import ctypes
 import math
 import threading
 
 import numpy as np
-import scipy.special.cython_special as _cython_special
-from llvmlite import ir
-from numba import njit, types
-from numba.extending import intrinsic
+from numba import njit
 
 __all__ = ["gaussian_sums", "noisy_waveform", "window_sums", "crossing_indices", "masked_argmax", "photon_events",
-           "expected_coincidences", "warm_up", "NDTRI_ADDRESS"]
+           "expected_coincidences", "warm_up", "ndtri", "ndtri_is_scipys"]
 
 
-_NDTRI_SIGNATURE = b"double (double, int __pyx_skip_dispatch)"
+# Coefficients of Cephes' ``ndtri`` (S. L. Moshier, Cephes Math Library 2.1, 1989; the routine
+# behind ``scipy.special.ndtri``): rational approximations for |y - 0.5| <= 3/8 (P0/Q0) and for
+# z = sqrt(-2 log y) in [2, 8) (P1/Q1) and [8, 64) (P2/Q2); Q's leading 1 implied.
+_NDTRI_P0 = np.array([-5.99633501014107895267E1, 9.80010754185999661536E1, -5.66762857469070293439E1,
+                      1.39312609387279679503E1, -1.23916583867381258016E0])
+_NDTRI_Q0 = np.array([1.95448858338141759834E0, 4.67627912898881538453E0, 8.63602421390890590575E1,
+                      -2.25462687854119370527E2, 2.00260212380060660359E2, -8.20372256168333339912E1,
+                      1.59056225126211695515E1, -1.18331621121330003142E0])
+_NDTRI_P1 = np.array([4.05544892305962419923E0, 3.15251094599893866154E1, 5.71628192246421288162E1,
+                      4.40805073893200834700E1, 1.46849561928858024014E1, 2.18663306850790267539E0,
+                      -1.40256079171354495875E-1, -3.50424626827848203418E-2, -8.57456785154685413611E-4])
+_NDTRI_Q1 = np.array([1.57799883256466749731E1, 4.53907635128879210584E1, 4.13172038254672030440E1,
+                      1.50425385692907503408E1, 2.50464946208309415979E0, -1.42182922854787788574E-1,
+                      -3.80806407691578277194E-2, -9.33259480895457427372E-4])
+_NDTRI_P2 = np.array([3.23774891776946035970E0, 6.91522889068984211695E0, 3.93881025292474443415E0,
+                      1.33303460815807542389E0, 2.01485389549179081538E-1, 1.23716634817820021358E-2,
+                      3.01581553508235416007E-4, 2.65806974686737550832E-6, 6.23974539184983293730E-9])
+_NDTRI_Q2 = np.array([6.02427039364742014255E0, 3.67983563856160859403E0, 1.37702099489081330271E0,
+                      2.16236993594496635890E-1, 1.34204006088543189037E-2, 3.28014464682127739104E-4,
+                      2.89247864745380683936E-6, 6.79019408009981274425E-9])
+_SQRT_2PI = 2.50662827463100050242E0
+_EXP_M2 = 0.13533528323661269189  # exp(-2)
 
 
-def _ndtri_address() -> int:
-    """Address of scipy's compiled ``ndtri`` in :mod:`scipy.special.cython_special`, or 0.
+@njit(nogil=True, cache=True, inline="always")
+def _polevl(x, c):  # pragma: no cover - compiled
+    a = c[0]
+    for i in range(1, c.shape[0]):
+        a = a * x + c[i]
+    return a
 
-    0 (and :mod:`sim.sensor.waveform` then uses its numpy definition) unless the Cython capsule
-    has the expected C signature and the function called through it returns what the ufunc
-    ``scipy.special.ndtri`` returns, bit for bit, on a few points.
+
+@njit(nogil=True, cache=True, inline="always")
+def _p1evl(x, c):  # pragma: no cover - compiled
+    a = x + c[0]
+    for i in range(1, c.shape[0]):
+        a = a * x + c[i]
+    return a
+
+
+@njit(nogil=True, cache=True)
+def ndtri(y):  # pragma: no cover - compiled
+    """Inverse of the standard normal CDF for 0 < y < 1: Cephes' ``ndtri`` [1]_, operation for
+    operation, so the same bits as ``scipy.special.ndtri`` with the same C library ``log``
+    (checked at first use by :func:`ndtri_is_scipys`); -inf at 0, inf at 1, NaN outside [0, 1].
+
+    References
+    ----------
+    .. [1] S. L. Moshier, Cephes Math Library Release 2.1, ``ndtri.c`` (1989), as in
+       ``scipy.special``.
     """
-    from scipy.special import ndtri
-
-    try:
-        capsule = _cython_special.__pyx_capi__["ndtri"]
-        name_of, pointer_of = ctypes.pythonapi.PyCapsule_GetName, ctypes.pythonapi.PyCapsule_GetPointer
-        name_of.restype, name_of.argtypes = ctypes.c_char_p, [ctypes.py_object]
-        pointer_of.restype, pointer_of.argtypes = ctypes.c_void_p, [ctypes.py_object, ctypes.c_char_p]
-        name = name_of(capsule)
-        if name != _NDTRI_SIGNATURE:
-            return 0
-        address = int(pointer_of(capsule, name))
-        fn = ctypes.CFUNCTYPE(ctypes.c_double, ctypes.c_double, ctypes.c_int)(address)
-        probe = (1e-300, 1e-12, 0.0135, 0.3, 0.5, 0.77, 0.9999999)
-        return address if all(fn(u, 0) == float(ndtri(u)) for u in probe) else 0
-    except (AttributeError, KeyError, TypeError, ValueError, OSError):  # pragma: no cover - other scipy builds
-        return 0
-
-
-#: Address of scipy's compiled ``ndtri`` (``double ndtri(double, int skip_dispatch)`` of
-#: :mod:`scipy.special.cython_special`: the routine behind the ufunc ``scipy.special.ndtri``, so
-#: the compiled loops draw the same normal numbers bit for bit); 0 where it is not available.
-NDTRI_ADDRESS = _ndtri_address()
+    if not (0.0 < y < 1.0):
+        return -math.inf if y == 0.0 else (math.inf if y == 1.0 else math.nan)
+    negate = True
+    if y > 1.0 - _EXP_M2:
+        y = 1.0 - y
+        negate = False
+    if y > _EXP_M2:
+        y = y - 0.5
+        y2 = y * y
+        x = y + y * (y2 * _polevl(y2, _NDTRI_P0) / _p1evl(y2, _NDTRI_Q0))
+        return x * _SQRT_2PI
+    x = math.sqrt(-2.0 * math.log(y))
+    x0 = x - math.log(x) / x
+    z = 1.0 / x
+    if x < 8.0:  # y > exp(-32)
+        x1 = z * _polevl(z, _NDTRI_P1) / _p1evl(z, _NDTRI_Q1)
+    else:
+        x1 = z * _polevl(z, _NDTRI_P2) / _p1evl(z, _NDTRI_Q2)
+    x = x0 - x1
+    return -x if negate else x
 
 
-@intrinsic
-def _call_dd(typingctx, fn, x):  # pragma: no cover - compiled
-    """``double fn(double x, int 0)`` for the C function at address ``fn`` (an integer argument,
-    so the calling loop stays cacheable; see :func:`sim.raycast._packets._call_c4`)."""
-    if not isinstance(fn, types.Integer) or not isinstance(x, types.Float):
-        return None
-    sig = types.float64(fn, types.float64)
+@njit(nogil=True, cache=True)
+def ndtri_array(u, out):  # pragma: no cover - compiled
+    """``out[i] = ndtri(u[i])``."""
+    for i in range(u.shape[0]):
+        out[i] = ndtri(u[i])
 
-    def codegen(context, builder, signature, args):
-        f64, i32 = ir.DoubleType(), ir.IntType(32)
-        fnty = ir.FunctionType(f64, [f64, i32])
-        f = builder.inttoptr(args[0], fnty.as_pointer())
-        return builder.call(f, [args[1], ir.Constant(i32, 0)])
 
-    return sig, codegen
+_NDTRI_CHECK = None
+
+
+def ndtri_is_scipys() -> bool:
+    """Whether :func:`ndtri` returns what ``scipy.special.ndtri`` returns, bit for bit, on 4000
+    points over all three branches, both tails and the values the noise draws reach (checked once
+    per process). Where not (another scipy algorithm or C library), :mod:`sim.sensor.waveform`
+    draws its noise with the numpy definition instead."""
+    global _NDTRI_CHECK
+    if _NDTRI_CHECK is None:
+        from scipy.special import ndtri as scipy_ndtri
+
+        scale = 2.0 ** -53
+        k = np.arange(1000, dtype=np.float64)
+        probe = np.concatenate([(k + 0.5) * scale, 1.0 - (k + 0.5) * scale, np.geomspace(1e-300, 0.5, 1000),
+                                np.linspace(0.001, 0.999, 1000)])
+        out = np.empty_like(probe)
+        ndtri_array(probe, out)
+        _NDTRI_CHECK = bool(out.tobytes() == scipy_ndtri(probe).tobytes())
+    return _NDTRI_CHECK
 
 
 @njit(nogil=True, cache=True)
@@ -190,21 +237,20 @@ def _mix64(z):  # pragma: no cover
 
 
 @njit(nogil=True, cache=True)
-def noisy_waveform(key, shot, beam, ndtri_fn, kernel, s, v, noise_var, n_len, saturation, out):  # pragma: no cover
+def noisy_waveform(key, shot, beam, kernel, s, v, noise_var, n_len, saturation, out):  # pragma: no cover
     """The noisy filtered waveform of each shot in one pass (``waveform._noisy``, step 3).
 
     x_k = s_k + sqrt(v_k + noise_var) u_k, u_k = sum_j c_j z_{k + j} with z_j the unit normal
     number ``ndtri(counter_uniform(key, shot, beam, j))``; clipped at ``saturation`` (NaN: no
     clipping) and 0 from ``n_len`` on. The same arithmetic, in the same order, as
-    :func:`sim.seeding.counter_uniform`, ``scipy.special.ndtri``, a tap-ordered FIR sum and the
-    numpy expression of the definition, so the values are identical bit for bit (tested).
+    :func:`sim.seeding.counter_uniform`, ``scipy.special.ndtri`` (:func:`ndtri`), a tap-ordered
+    FIR sum and the numpy expression of the definition, so the values are identical bit for bit
+    (tested).
 
     Parameters
     ----------
     key : uint64
     shot, beam : (n,) int64, >= 0
-    ndtri_fn : int
-        :data:`NDTRI_ADDRESS`.
     kernel : (2 h + 1,) float64
         Noise colouring taps.
     s, v : (n, L) float64
@@ -230,7 +276,7 @@ def noisy_waveform(key, shot, beam, ndtri_fn, kernel, s, v, noise_var, n_len, sa
         nl = n_len[i]
         for j in range(nl + m - 1):
             h = _mix64(base + np.uint64(j) * k4 + key)
-            z[j] = _call_dd(ndtri_fn, (float(h >> np.uint64(11)) + 0.5) * scale)
+            z[j] = ndtri((float(h >> np.uint64(11)) + 0.5) * scale)
         # tap-major: each acc[k] adds its taps in order j = 0, 1, ..., while the loop over k
         # is free of dependencies and vectorises
         for k in range(nl):
@@ -700,7 +746,8 @@ def warm_up() -> threading.Thread:
 def _load_kernels() -> None:
     e2, e1, i1 = np.empty((0, 1)), np.empty(0), np.empty(0, np.int64)
     gaussian_sums(e2, e2, i1, 1.0, 1.0, e1, 1.0, 1.0, e1, e2, e2)
-    noisy_waveform(np.uint64(0), i1, i1, NDTRI_ADDRESS, np.ones(1), e2, e2, e1, i1, 1.0, e2)
+    noisy_waveform(np.uint64(0), i1, i1, np.ones(1), e2, e2, e1, i1, 1.0, e2)
+    ndtri_is_scipys()
     window_sums(e2, e2, np.empty((0, 1), np.bool_), i1, 1.0, np.empty((0, 4)))
     crossing_indices(e2, e1, np.empty((0, 1), np.bool_), i1, i1, i1.copy(), i1.copy())
     masked_argmax(e2, np.empty((0, 1), np.bool_), i1.copy())

@@ -272,8 +272,8 @@ def _threshold(det: DetectorParams, chain, *, sigma_bg, n):
 
 def noisy_waveform_definition(*, seed, shot_id, beam_id, kernel, s, v, noise_var, n_len, saturation):
     """The noisy filtered waveform by its definition, in numpy (what the compiled
-    :func:`sim.sensor._wavekernels.noisy_waveform` computes, bit for bit; used where scipy's
-    compiled ``ndtri`` cannot be called by address, and by the tests as the reference).
+    :func:`sim.sensor._wavekernels.noisy_waveform` computes, bit for bit; used where its compiled
+    ``ndtri`` is not scipy's bit for bit, and by the tests as the reference).
 
     x_k = s_k + sqrt(v_k + noise_var) u_k with u_k = sum_j c_j z_{k + j} (the taps added in
     order) and z_j = ndtri(counter_uniform(seed, "detection.waveform", shot, beam, j)); clipped
@@ -315,10 +315,10 @@ def _noisy(det, chain, *, s, v, b_rate, w: _Windows, seed, shot_id, beam_id):
     if det.noise:
         nv = np.empty(n)  # a writeable array, as the kernel warm-up compiles it for
         nv[:] = chain.noise_var_pe2(signal_shot_rate=0.0, baseline_rate_pe_per_s=b_rate)
-        if kern.NDTRI_ADDRESS:
+        if kern.ndtri_is_scipys():
             x = np.empty((n, w.length))
             kern.noisy_waveform(np.uint64(seeding.stream_key(seed, "detection.waveform")), shot_id, beam_id,
-                                kern.NDTRI_ADDRESS, chain.kernel, s, v, nv, w.n_len, sat, x)
+                                chain.kernel, s, v, nv, w.n_len, sat, x)
         else:
             x = noisy_waveform_definition(seed=seed, shot_id=shot_id, beam_id=beam_id, kernel=chain.kernel, s=s,
                                           v=v, noise_var=nv, n_len=w.n_len, saturation=sat)
