@@ -274,9 +274,12 @@ def noisy_waveform(key, shot, beam, kernel, s, v, noise_var, n_len, saturation, 
     for i in range(n):
         base = np.uint64(shot[i]) * k2 + np.uint64(beam[i]) * k3
         nl = n_len[i]
+        # the uniforms (a loop of integer arithmetic, vectorised), then their normal numbers
         for j in range(nl + m - 1):
             h = _mix64(base + np.uint64(j) * k4 + key)
-            z[j] = ndtri((float(h >> np.uint64(11)) + 0.5) * scale)
+            z[j] = (float(h >> np.uint64(11)) + 0.5) * scale
+        for j in range(nl + m - 1):
+            z[j] = ndtri(z[j])
         # tap-major: each acc[k] adds its taps in order j = 0, 1, ..., while the loop over k
         # is free of dependencies and vectorises
         for k in range(nl):
