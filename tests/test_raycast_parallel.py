@@ -123,7 +123,7 @@ def test_pieces_run_once_each_on_the_caller_and_the_pool():
     import threading
     import time
 
-    from sim.raycast.base import _run_pieces
+    from sim.raycast.base import run_pieces
 
     seen, lock = [], threading.Lock()
 
@@ -133,7 +133,7 @@ def test_pieces_run_once_each_on_the_caller_and_the_pool():
         time.sleep(0.001)  # as a compiled piece does, let the other threads run
 
     pieces = list(range(40))
-    _run_pieces(run, pieces, 2)
+    run_pieces(run, pieces, 2)
     assert sorted(s for s, _ in seen) == pieces
     assert threading.current_thread().name in {t for _, t in seen}  # the caller works too
 
@@ -142,7 +142,7 @@ def test_a_failing_piece_stops_the_others_and_is_raised():
     import threading
     import time
 
-    from sim.raycast.base import _run_pieces
+    from sim.raycast.base import run_pieces
 
     started, lock = [], threading.Lock()
 
@@ -154,5 +154,27 @@ def test_a_failing_piece_stops_the_others_and_is_raised():
         time.sleep(0.002)
 
     with pytest.raises(RuntimeError, match="piece 3 failed"):
-        _run_pieces(run, list(range(200)), 2)
+        run_pieces(run, list(range(200)), 2)
     assert 3 in started and len(started) < 20  # no new piece after the failure
+
+
+def test_pieces_run_from_threads_of_the_same_pool_do_not_wait_on_each_other():
+    """Both threads of a pool call run_pieces on that pool: the helpers they queue cannot start
+    (every thread is a caller) and are cancelled once the callers have done every piece, instead
+    of being waited for forever."""
+    import threading
+
+    from sim.raycast.base import run_pieces, thread_pool
+
+    both = threading.Barrier(2, timeout=30)
+    done = [[], []]
+
+    def caller(j):
+        both.wait()  # both pool threads busy before either queues a helper
+        run_pieces(done[j].append, list(range(10)), 2, name="sim-test-nested")
+
+    pool = thread_pool(2, name="sim-test-nested")
+    futures = [pool.submit(caller, j) for j in range(2)]
+    for f in futures:
+        f.result(timeout=30)
+    assert sorted(done[0]) == sorted(done[1]) == list(range(10))

@@ -349,3 +349,31 @@ def test_preflight_knows_the_waveform_stage():
     assert 0 < est["lidar.max_window_samples"].nbytes < 2**30
     # 1000 shots x (10 sigma_sys / 0.5 ns = 72 samples) x float32 x 2 copies
     assert est["output.waveforms"].nbytes == pytest.approx(1000 * 72 * 4 * 2, rel=0.05)
+
+
+def test_row_kernels_on_threads_give_the_same_bits(monkeypatch):
+    """The Gaussian sums and the noise pass split in row blocks over threads (in_row_blocks): each
+    row is computed from its own inputs, so the same bits as one call on the whole chunk."""
+    rng = np.random.default_rng(21)
+    n, r, length = 37, 9, 160
+    centre, weight = rng.uniform(10, 150, (n, r)), rng.uniform(0, 50, (n, r))
+    weight[rng.random((n, r)) < 0.2] = 0.0
+    n_len = rng.integers(0, length + 1, n).astype(np.int64)
+    half1, half2 = np.full(n, 25.0), np.full(n, 21.0)
+    sums = []
+    for min_samples in (1 << 40, 1):  # one call, then row blocks on every core
+        monkeypatch.setattr(kern, "MIN_SAMPLES_PER_THREAD", min_samples)
+        o1, o2 = np.zeros((n, length)), np.zeros((n, length))
+        kern.in_row_blocks(kern.gaussian_sums, (centre, weight, n_len, 1.3, 5.0, half1, 0.7, 4.2, half2, o1, o2),
+                           (0, 1, 2, 5, 8, 9, 10), n_rows=n, n_samples=n * length)
+        x = np.full((n, length), -1.0)
+        taps = np.array([0.2, 0.5, 0.8, 0.5, 0.2])
+        kern.in_row_blocks(kern.noisy_waveform, (np.uint64(7), np.arange(n), np.zeros(n, np.int64), taps, o1, o2,
+                                                 np.ones(n), n_len, np.nan, x), (1, 2, 4, 5, 6, 7, 9),
+                           n_rows=n, n_samples=n * length)
+        sums.append((o1, o2, x))
+    direct1, direct2 = np.zeros((n, length)), np.zeros((n, length))
+    kern.gaussian_sums(centre, weight, n_len, 1.3, 5.0, half1, 0.7, 4.2, half2, direct1, direct2)
+    for (a1, a2, ax), (b1, b2, bx) in zip(sums[:1], sums[1:]):
+        assert a1.tobytes() == b1.tobytes() == direct1.tobytes() and a2.tobytes() == b2.tobytes() == direct2.tobytes()
+        assert ax.tobytes() == bx.tobytes() and np.all(ax[np.arange(length)[None, :] >= n_len[:, None]] == 0.0)

@@ -61,7 +61,8 @@ import threading
 import numpy as np
 
 from sim.raycast.base import (BACKENDS, DEFAULT_CHUNK_RAYS, FAR_F32, MIN_RAYS_PER_THREAD,  # noqa: F401
-                              GridRefinement, RayCaster, RayHits, check_rays, slab_interval, thread_pool)
+                              GridRefinement, RayCaster, RayHits, check_rays, run_pieces, slab_interval,
+                              thread_pool)
 from sim.raycast.embree_caster import EmbreeCaster, packets_enabled, warm_up_packets
 from sim.raycast.open3d_caster import Open3dCaster
 

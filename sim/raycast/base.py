@@ -68,14 +68,17 @@ if hasattr(os, "register_at_fork"):
     os.register_at_fork(after_in_child=_forget_pools)
 
 
-def _run_pieces(run, pieces: list, k: int) -> None:
+def run_pieces(run, pieces: list, k: int, *, name: str = "sim-raycast") -> None:
     """Call ``run(piece)`` for every piece, on the calling thread and ``k - 1`` threads of the
-    pool, each taking the next piece not yet taken until none is left.
+    pool ``name`` (:func:`thread_pool`), each taking the next piece not yet taken until none is
+    left.
 
     The calling thread works instead of waiting: k threads on k cores, and no thread woken per
     finished piece (with the caller waiting on one future per piece, its wake-ups cost ~0.2 ms
-    of CPU per piece in cache refills and switches, 2 % of a 1 M-ray cast at 2 threads). After
-    the first error no new piece is taken; the first error is raised once all threads stopped.
+    of CPU per piece in cache refills and switches, 2 % of a 1 M-ray cast at 2 threads). Helpers
+    that had not started when the caller ran out of pieces are cancelled, so a caller that is
+    itself a thread of the same pool never waits on work queued behind it. After the first error
+    no new piece is taken; the first error is raised once all threads stopped.
     """
     lock = threading.Lock()
     todo = iter(pieces)
@@ -94,10 +97,12 @@ def _run_pieces(run, pieces: list, k: int) -> None:
                     failed.append(exc)
                 return
 
-    helpers = [thread_pool(k).submit(work) for _ in range(min(k, len(pieces)) - 1)]
+    pool = thread_pool(k, name=name)
+    helpers = [pool.submit(work) for _ in range(min(k, len(pieces)) - 1)]
     work()
     for f in helpers:
-        f.result()
+        if not f.cancel():
+            f.result()
     if failed:
         raise failed[0]
 
@@ -523,7 +528,7 @@ class RayCaster(abc.ABC):
                 for s in pieces:
                     run(s)
             else:
-                _run_pieces(run, pieces, k)
+                run_pieces(run, pieces, k)
         except _BadRay:
             check_rays(o, d, max_range_m=max_range_m, min_range_m=min_range_m)  # names a non-finite value
             raise ValueError("dirs_body must be non-zero vectors") from None

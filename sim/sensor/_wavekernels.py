@@ -14,13 +14,14 @@ fast-math, so a shot's values do not depend on the chunk it is in.
 from __future__ import annotations
 
 import math
+import os
 import threading
 
 import numpy as np
 from numba import njit
 
 __all__ = ["gaussian_sums", "noisy_waveform", "window_sums", "crossing_indices", "masked_argmax", "photon_events",
-           "expected_coincidences", "warm_up", "ndtri", "ndtri_is_scipys"]
+           "expected_coincidences", "warm_up", "ndtri", "ndtri_is_scipys", "in_row_blocks"]
 
 
 # Coefficients of Cephes' ``ndtri`` (S. L. Moshier, Cephes Math Library 2.1, 1989; the routine
@@ -123,6 +124,43 @@ def ndtri_is_scipys() -> bool:
         ndtri_array(probe, out)
         _NDTRI_CHECK = bool(out.tobytes() == scipy_ndtri(probe).tobytes())
     return _NDTRI_CHECK
+
+
+#: Samples per thread below which :func:`in_row_blocks` runs a kernel on the calling thread.
+MIN_SAMPLES_PER_THREAD = 1 << 15
+
+
+def in_row_blocks(kernel, args: tuple, row_args: tuple[int, ...], *, n_rows: int, n_samples: int) -> None:
+    """``kernel(*args)`` with its rows split in blocks over the machine's cores.
+
+    The row kernels here (:func:`gaussian_sums`, :func:`noisy_waveform`) compute each shot's row
+    from that row's inputs alone, so blocks of rows give the same bits on any number of threads.
+
+    Parameters
+    ----------
+    kernel : compiled function
+    args : tuple
+        Its arguments.
+    row_args : tuple of int
+        Positions in ``args`` of the per-row arrays (sliced ``[a:b]`` for a block).
+    n_rows : int
+        Rows (shots).
+    n_samples : int
+        Samples of work in all (below ``MIN_SAMPLES_PER_THREAD`` per thread: fewer threads).
+    """
+    from sim.raycast import run_pieces
+
+    k = int(min(os.cpu_count() or 1, n_rows, n_samples // MIN_SAMPLES_PER_THREAD))
+    if k <= 1:
+        kernel(*args)
+        return
+    bounds = np.linspace(0, n_rows, k + 1).astype(np.int64)
+
+    def run(block):
+        a, b = block
+        kernel(*(x[a:b] if i in row_args else x for i, x in enumerate(args)))
+
+    run_pieces(run, list(zip(bounds[:-1], bounds[1:])), k, name="sim-waveform")
 
 
 @njit(nogil=True, cache=True)
