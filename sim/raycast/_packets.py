@@ -375,6 +375,8 @@ def _make_cast_kernel(width: int):
             if bad:  # a non-finite origin or direction or a zero direction: stop, nothing of the block cast
                 for k in range(m):
                     if L[_BAD * B + k] != 0.0:
+                        if stream:
+                            _store_fence()
                         return b0 + k
             for p in range(n_pk):  # packets: groups of w rays counted from the piece start
                 if p * w >= m:
