@@ -126,8 +126,10 @@ def ndtri_is_scipys() -> bool:
     return _NDTRI_CHECK
 
 
-#: Samples per thread below which :func:`in_row_blocks` runs a kernel on the calling thread.
-MIN_SAMPLES_PER_THREAD = 1 << 15
+#: Samples per thread below which :func:`in_row_blocks` runs a kernel on the calling thread (~1 ms
+#: of work: the hand-over to a pool thread then costs a few per cent; smaller chunks, as a
+#: campaign case's, stay on one thread).
+MIN_SAMPLES_PER_THREAD = 1 << 18
 
 
 def in_row_blocks(kernel, args: tuple, row_args: tuple[int, ...], *, n_rows: int, n_samples: int) -> None:
