@@ -255,7 +255,14 @@ def test_random_valid_scenes_make_datasets_that_verify(case):
             write_dem(tmp / "dem.tif", terrain["n"], terrain["px"], terrain["seed"], terrain["relief"])
             d = {**d, "dem": {"path": str(tmp / "dem.tif")}}
         d["output"] = {**d["output"], "dir": str(tmp / "out")}
-        path = run_scene(parse_scene(d))
+        try:
+            path = run_scene(parse_scene(d))
+        except SceneError as err:
+            # the strategy cannot know the synthetic terrain's height before it is made: a
+            # drawn altitude below it is not a valid scene (the run says so and writes nothing)
+            assert "below the terrain" in str(err), err
+            assert not (tmp / "out").exists() or not any((tmp / "out").iterdir())
+            assume(False)
         problems = verify_dataset(path)
         assert problems == [], (problems, json.dumps(d))
         assert sorted(p.name for p in tmp.iterdir() if p.name != "dem.tif") == ["out"]
