@@ -343,7 +343,8 @@ def _make_cast_kernel(width: int):
                     finite = ((abs(bx) <= _FMAX) & (abs(by) <= _FMAX) & (abs(bz) <= _FMAX)
                               & (abs(dx) <= _FMAX) & (abs(dy) <= _FMAX) & (abs(dz) <= _FMAX))
                     norm = math.sqrt(dx * dx + dy * dy + dz * dz)
-                    bad += np.int64((norm == 0.0) | (not finite))
+                    is_bad = (norm == 0.0) | (not finite)
+                    bad += np.int64(is_bad)
                     dx, dy, dz = dx / norm, dy / norm, dz / norm
                     ox, oy, oz = bx - ox0, by - oy0, bz - oz0
                     # the slab test of prepare_rays, axis by axis
@@ -362,7 +363,7 @@ def _make_cast_kernel(width: int):
                     ok = start <= stop
                     L[_DX * B + k], L[_DY * B + k], L[_DZ * B + k] = dx, dy, dz
                     L[_TS * B + k] = start
-                    L[_BAD * B + k] = 1.0 if (norm == 0.0) | (not finite) else 0.0
+                    L[_BAD * B + k] = 1.0 if is_bad else 0.0
                     tfar = min((stop - start) * (1.0 + 1e-5) + 1e-2, far_f32) if ok else -1.0
                     rh_f[q + f_ox] = np.float32(ox + start * dx if ok else ox)
                     rh_f[q + f_oy] = np.float32(oy + start * dy if ok else oy)
@@ -530,10 +531,10 @@ def _gather_faces(L, P, m, faces, verts):  # pragma: no cover - compiled
         L[_V2X * B + k], L[_V2Y * B + k], L[_V2Z * B + k] = verts[c], verts[c + u1], verts[c + u2]
 
 
-#: Byte offset of the ray packets in the block scratch, from the start of its float64 rows
-#: (mod 4096: where the packets' stores and the rows' loads do not alias in the low 12 address
-#: bits, the "4K aliasing" that stalls loads behind unrelated stores; measured, see
-#: :func:`block_scratch`).
+#: Byte offset of the ray packets in the block scratch, from the start of its float64 rows: past
+#: the rows, classes, masks and hit triangles (14 208 bytes). A fixed offset, so that the speed
+#: does not depend on where the allocator puts the buffers; offsets 0-3584 mod 4096 measured
+#: alike within noise, 1536 a little best in one sweep.
 _PACKETS_AT = 16384 + 1536
 
 

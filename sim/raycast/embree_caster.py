@@ -214,8 +214,8 @@ def warm_up_packets() -> None:
     :class:`EmbreeCaster` uses, on an empty batch (Embree is not called)."""
     from sim.raycast._packets import cast_packets
 
-    device = EmbreeCaster._new_device()
-    route = _packet_route(device[2][1]) if device[2] else None
+    device, scene, handles = EmbreeCaster._new_device()  # held while the device is queried
+    route = _packet_route(handles[1]) if handles else None
     if route is None:
         return
     width = route[0]
