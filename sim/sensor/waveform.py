@@ -259,7 +259,8 @@ def _expected(rr, nn, w: _Windows, chain):
     kern.in_row_blocks(kern.gaussian_sums, (np.ascontiguousarray(centre), np.ascontiguousarray(weight), w.n_len,
                                             chain.amplitude_per_pe(), s_sys, w.half_sigmas * s_sys,
                                             chain.shot_amplitude_per_pe(), s_shot, w.half_sigmas * s_shot, s, v),
-                       (0, 1, 2, 5, 8, 9, 10), n_rows=n, n_samples=int(np.count_nonzero(w.valid)) * 64)
+                       (0, 1, 2, 5, 8, 9, 10), n_rows=n,
+                       n_samples=int(np.count_nonzero(w.valid)) * 64)  # work: ~64+ support samples a ray
     return s, v
 
 
@@ -320,7 +321,8 @@ def _noisy(det, chain, *, s, v, b_rate, w: _Windows, seed, shot_id, beam_id):
             x = np.empty((n, w.length))
             kern.in_row_blocks(kern.noisy_waveform, (np.uint64(seeding.stream_key(seed, "detection.waveform")),
                                                      shot_id, beam_id, chain.kernel, s, v, nv, w.n_len, sat, x),
-                               (1, 2, 4, 5, 6, 7, 9), n_rows=n, n_samples=int(np.sum(w.n_len)) * 4)
+                               (1, 2, 4, 5, 6, 7, 9), n_rows=n,
+                               n_samples=int(np.sum(w.n_len)) * 4)  # a noisy sample: ~4 sum samples' work
         else:
             x = noisy_waveform_definition(seed=seed, shot_id=shot_id, beam_id=beam_id, kernel=chain.kernel, s=s,
                                           v=v, noise_var=nv, n_len=w.n_len, saturation=sat)
